@@ -27,7 +27,8 @@ from sb3_ersac.ersac.policies import ERSACPolicy, PastStateExtractor
 
 SelfERSAC = TypeVar("SelfERSAC", bound="ERSAC")
 
-MEMORY_FILE = "episodic_memory.pth"
+# Not ".pth": SB3 loads every .pth member of the archive as module parameters.
+MEMORY_FILE = "episodic_memory.pt"
 
 
 def check_vec_normalize(algo: str, env: GymEnv | None) -> None:
@@ -292,7 +293,7 @@ class ERSAC(SAC):
         exclude: list[str] | None = None,
         include: list[str] | None = None,
     ) -> None:
-        """Save like SB3, plus the episodic memory that acting needs (``episodic_memory.pth``)."""
+        """Save like SB3, plus the episodic memory that acting needs (``episodic_memory.pt``)."""
         archive_bytes = io.BytesIO()
         super().save(archive_bytes, exclude=exclude, include=include)
         with zipfile.ZipFile(archive_bytes, mode="a") as archive, archive.open(MEMORY_FILE, mode="w") as member:

@@ -1,0 +1,151 @@
+"""ERSAC as an SB3 algorithm: reduction to SAC, real envs, VecNormalize, bad input."""
+
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3 import SAC
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import VecNormalize
+
+from sb3_ersac import ERSAC
+from sb3_ersac.ersac.policies import PastStateExtractor
+
+SMALL = dict(learning_starts=100, batch_size=32, buffer_size=2000, policy_kwargs=dict(net_arch=[32, 32]))
+
+
+def test_eta_zero_without_past_state_trains_exactly_like_sac():
+    shared = dict(learning_rate=1e-3, learning_starts=100, batch_size=64, buffer_size=5000, ent_coef="auto_0.1", seed=3)
+
+    def train_and_snapshot(model):
+        # Each model runs alone from its own seeding: they share torch's and numpy's global RNG.
+        snapshots = []
+        for _ in range(2):  # compared twice: the updates match step by step, not just at the end
+            model.learn(150, reset_num_timesteps=False)
+            snapshots.append(({k: v.clone() for k, v in model.policy.state_dict().items()}, model.log_ent_coef.clone()))
+        return snapshots
+
+    sac_snapshots = train_and_snapshot(SAC("MlpPolicy", "Pendulum-v1", **shared))
+    ersac_snapshots = train_and_snapshot(ERSAC("MlpPolicy", "Pendulum-v1", eta=0.0, use_past_state=False, **shared))
+    for (sac_params, sac_ent), (ersac_params, ersac_ent) in zip(sac_snapshots, ersac_snapshots):
+        assert sac_params.keys() == ersac_params.keys()
+        for name, value in ersac_params.items():
+            assert th.equal(value, sac_params[name]), name
+        assert th.equal(sac_ent, ersac_ent)
+
+
+def test_policy_sees_expanded_space_but_model_keeps_env_space():
+    model = ERSAC("MlpPolicy", "Pendulum-v1", **SMALL)
+    layout = model.replay_buffer.layout
+    assert model.observation_space == gym.make("Pendulum-v1").observation_space
+    assert model.policy.observation_space.shape == (3 + layout.size,)
+    extractors = [model.actor.features_extractor, model.critic.features_extractor, model.critic_target.features_extractor]
+    assert all(isinstance(e, PastStateExtractor) for e in extractors)
+    assert len({id(e) for e in extractors}) == 3  # actor, critic and target each own one
+
+
+def test_learns_with_two_envs_and_logs_retrieval_statistics():
+    env = make_vec_env("Pendulum-v1", n_envs=2, seed=0)
+    model = ERSAC("MlpPolicy", env, seed=0, **SMALL)
+    model.learn(300, progress_bar=True)
+    model.train(gradient_steps=2, batch_size=32)
+    logged = model.logger.name_to_value
+    for key in ("ersac/past_reward", "ersac/neighbor_distance", "ersac/valid_neighbors", "ersac/retrieval_time_ms"):
+        assert key in logged and np.isfinite(logged[key]), key
+    actions, _ = model.predict(env.reset(), deterministic=True)
+    assert actions.shape == (2, 1)
+
+
+@pytest.mark.parametrize("env_id", ["Hopper-v5", "LunarLanderContinuous-v3"])
+def test_runs_on_mujoco_and_box2d(env_id):
+    model = ERSAC("MlpPolicy", env_id, seed=0, **SMALL)
+    model.learn(250)
+    assert model.replay_buffer.memory.n_slots == 250
+    obs, _ = gym.make(env_id).reset(seed=0)
+    action, _ = model.predict(obs, deterministic=True)
+    assert model.action_space.contains(action)
+
+
+def test_vec_normalize_reward_normalisation_reaches_the_past_rewards():
+    env = VecNormalize(make_vec_env("Pendulum-v1", n_envs=1, seed=0), norm_obs=False, norm_reward=True)
+    model = ERSAC("MlpPolicy", env, seed=0, **SMALL)
+    model.learn(300)
+    buffer = model.replay_buffer
+    np.random.seed(0)
+    normalized = buffer.sample(64, env=env)
+    np.random.seed(0)
+    raw = buffer.sample(64)
+    # Pendulum rewards are in [-16, 0]; normalised ones are on the return's scale, so r^e shrinks too
+    assert normalized.rewards.abs().mean() < 0.5 * raw.rewards.abs().mean()
+
+
+def test_vec_normalize_observation_normalisation_is_refused():
+    env = VecNormalize(make_vec_env("Pendulum-v1", n_envs=1), norm_obs=True)
+    with pytest.raises(ValueError, match="norm_obs=True"):
+        ERSAC("MlpPolicy", env)
+    model = ERSAC("MlpPolicy", "Pendulum-v1", **SMALL)
+    with pytest.raises(ValueError, match="norm_obs=True"):
+        model.set_env(env)
+
+
+def test_predict_with_an_empty_memory_warns_once():
+    model = ERSAC("MlpPolicy", "Pendulum-v1", **SMALL)
+    obs, _ = gym.make("Pendulum-v1").reset(seed=0)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        model.predict(obs)
+        model.predict(obs)
+    assert sum("memory is empty" in str(w.message) for w in caught) == 1
+
+
+@pytest.mark.skipif(not th.cuda.is_available(), reason="needs a CUDA GPU")
+def test_memory_and_networks_run_on_cuda():
+    model = ERSAC("MlpPolicy", "Pendulum-v1", device="cuda", **SMALL)
+    model.learn(200)
+    assert model.replay_buffer.memory.state_keys.device.type == "cuda"
+    assert model.replay_buffer.sample(8).observations.device.type == "cuda"
+
+
+class ImageObservation(gym.ObservationWrapper):
+    def __init__(self, env):
+        super().__init__(env)
+        self.observation_space = gym.spaces.Box(0, 255, (3, 1, 1), np.uint8)
+
+    def observation(self, obs):
+        return np.zeros((3, 1, 1), np.uint8)
+
+
+class DictObservation(gym.ObservationWrapper):
+    def __init__(self, env):
+        super().__init__(env)
+        self.observation_space = gym.spaces.Dict({"state": env.observation_space})
+
+    def observation(self, obs):
+        return {"state": obs}
+
+
+@pytest.mark.parametrize(
+    "kwargs,env,message",
+    [
+        ({}, lambda: gym.make("CartPole-v1"), "needs a Box action space; got Discrete"),
+        ({}, lambda: DictObservation(gym.make("Pendulum-v1")), "needs a Box observation space; got Dict"),
+        ({}, lambda: ImageObservation(gym.make("Pendulum-v1")), "images are not supported"),
+        ({"n_steps": 3}, None, "n_steps=3"),
+        ({"optimize_memory_usage": True}, None, "optimize_memory_usage=True"),
+        ({"replay_buffer_class": ReplayBuffer}, None, "needs an episodic replay buffer"),
+        ({"eta": float("nan")}, None, "eta must be a finite number"),
+        ({"eta": "big"}, None, "eta must be a finite number"),
+        ({"n_neighbors": 0}, None, "n_neighbors must be an integer of at least 1"),
+        ({"key_dim": 0}, None, "key_dim must be an integer of at least 1"),
+        ({"trajectory_length": 0}, None, "trajectory_length must be an integer of at least 1"),
+        ({"return_horizon": 0}, None, "return_horizon must be an integer"),
+        ({"neighbor_weighting": "gaussian"}, None, "neighbor_weighting must be one of"),
+        ({"reward_key": "action"}, None, "reward_key must be one of"),
+    ],
+)
+def test_bad_input_gets_one_clear_sentence(kwargs, env, message):
+    with pytest.raises(ValueError, match=message):
+        ERSAC("MlpPolicy", env() if env else "Pendulum-v1", **kwargs)

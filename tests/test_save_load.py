@@ -1,0 +1,95 @@
+"""Save/load: a loaded ERSAC acts exactly as before saving, in a fresh process; buffers round-trip."""
+
+import json
+import subprocess
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3.common.env_util import make_vec_env
+
+from sb3_ersac import ERSAC
+
+SMALL = dict(learning_starts=100, batch_size=32, buffer_size=1000, policy_kwargs=dict(net_arch=[32, 32]), seed=0)
+
+
+def probe_observations(n=20):
+    env = gym.make("Pendulum-v1")
+    env.reset(seed=123)
+    return np.stack([env.observation_space.sample() for _ in range(n)])
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    model = ERSAC("MlpPolicy", "Pendulum-v1", **SMALL)
+    model.learn(400)
+    path = tmp_path_factory.mktemp("model") / "ersac_pendulum"
+    model.save(path)
+    return model, path.with_suffix(".zip")
+
+
+def test_loaded_model_in_a_fresh_process_acts_identically(trained, tmp_path):
+    model, path = trained
+    obs = probe_observations()
+    np.save(tmp_path / "obs.npy", obs)
+    expected, _ = model.predict(obs, deterministic=True)
+    script = (
+        "import json, sys, numpy as np\n"
+        "from sb3_ersac import ERSAC\n"
+        "model = ERSAC.load(sys.argv[1])\n"
+        "actions, _ = model.predict(np.load(sys.argv[2]), deterministic=True)\n"
+        "print(json.dumps({'actions': actions.tolist(), 'slots': model.replay_buffer.memory.n_slots}))\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", script, str(path), str(tmp_path / "obs.npy")], capture_output=True, text=True, check=True
+    )
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    assert result["slots"] == 400  # the memory came back, not an empty one
+    np.testing.assert_array_equal(np.array(result["actions"], dtype=np.float32), expected)
+
+
+def test_loaded_memory_matters_for_acting(trained):
+    model, path = trained
+    loaded = ERSAC.load(path)
+    obs = probe_observations()
+    expected, _ = model.predict(obs, deterministic=True)
+    np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], expected)
+    fresh = ERSAC("MlpPolicy", "Pendulum-v1", **SMALL)
+    fresh.set_parameters(str(path))
+    with pytest.warns(UserWarning, match="memory is empty"):
+        without_memory, _ = fresh.predict(obs, deterministic=True)
+    assert not np.array_equal(without_memory, expected)
+
+
+def test_model_trained_with_two_envs_loads_for_one_env(tmp_path):
+    model = ERSAC("MlpPolicy", make_vec_env("Pendulum-v1", n_envs=2, seed=0), **SMALL)
+    model.learn(300)
+    model.save(tmp_path / "two")
+    loaded = ERSAC.load(tmp_path / "two.zip", env=gym.make("Pendulum-v1"))
+    obs = probe_observations()
+    np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
+    loaded.learn(50)  # and it keeps training with one env on the two-column memory
+
+
+def test_loading_with_another_buffer_size_is_refused(trained):
+    _, path = trained
+    with pytest.raises(ValueError, match="buffer_size"):
+        ERSAC.load(path, buffer_size=10)
+
+
+def test_replay_buffer_round_trip_and_resume(trained, tmp_path):
+    model, path = trained
+    model.save_replay_buffer(tmp_path / "buffer")
+    loaded = ERSAC.load(path, env=gym.make("Pendulum-v1"))
+    loaded.load_replay_buffer(tmp_path / "buffer.pkl")
+    original, restored = model.replay_buffer, loaded.replay_buffer
+    np.testing.assert_array_equal(original.observations, restored.observations)
+    np.testing.assert_array_equal(original.rewards, restored.rewards)
+    for name in ("state_keys", "state_action_keys", "episode", "step", "observations"):
+        assert th.equal(getattr(original.memory, name), getattr(restored.memory, name)), name
+    assert restored.pos == original.pos
+    loaded.learn(200, reset_num_timesteps=False)
+    assert loaded.num_timesteps == 600
+    assert restored.memory.n_slots == 600
