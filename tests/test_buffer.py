@@ -85,7 +85,7 @@ def test_sampled_rewards_are_r_plus_eta_times_past_reward(filled):
     rew = buffer.rewards.reshape(-1).astype(np.float64)
     sa_keys = np.concatenate([obs, act], 1) @ buffer.memory.state_action_projection.double().numpy()
 
-    past_returns, distances, valids = [], [], []
+    past_returns, distances = [], []
     for row, col in zip(rows, cols):
         q = row * 2 + col
         nbrs, dist = reference_neighbors(sa_keys, labels, steps, sa_keys[q], labels[q], steps[q])
