@@ -1,0 +1,12 @@
+#!/usr/bin/env bash
+# Set up, then run the whole test suite (pass -m "not slow" to skip the learning runs).
+set -uo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup.sh || exit 1
+.venv/bin/ruff check sb3_ersac tests examples benchmarks || exit 1
+.venv/bin/python -m pytest "$@"
+rc=$?
+if [ "$rc" -eq 5 ]; then
+  echo "pytest collected no tests"
+fi
+exit "$rc"
