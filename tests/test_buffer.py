@@ -172,3 +172,21 @@ def test_retrieval_statistics_are_reported(filled):
     assert set(stats) == {"neighbor_distance", "valid_neighbors", "past_reward", "reward_scale", "retrieval_time_ms"}
     assert stats["valid_neighbors"] == 1.0 and stats["neighbor_distance"] > 0
     assert buffer.pop_retrieval_stats() == {}
+
+
+def test_neighbor_cache_gives_the_same_batches_as_brute_force(filled):
+    buffer, _, _ = filled
+    env = gym.make("Pendulum-v1")
+    brute = EpisodicReplayBuffer(
+        500, env.observation_space, env.action_space, device="cpu", n_envs=2, eta=ETA, seed=0, use_neighbor_cache=False
+    )
+    fill_from_env(brute, 650)
+    assert brute.memory.cached_keys == () and buffer.memory.cached_keys == ("state", "state_action")
+    for seed in range(3):
+        np.random.seed(seed)
+        fast_batch = buffer.sample(128)
+        np.random.seed(seed)
+        brute_batch = brute.sample(128)
+        for name, fast, slow in zip(fast_batch._fields, fast_batch, brute_batch):
+            if fast is not None:
+                assert th.equal(fast, slow), name

@@ -149,3 +149,14 @@ class DictObservation(gym.ObservationWrapper):
 def test_bad_input_gets_one_clear_sentence(kwargs, env, message):
     with pytest.raises(ValueError, match=message):
         ERSAC("MlpPolicy", env() if env else "Pendulum-v1", **kwargs)
+
+
+def test_training_with_the_neighbor_cache_equals_training_with_brute_force():
+    def train(use_cache):
+        model = ERSAC("MlpPolicy", "Pendulum-v1", seed=1, replay_buffer_kwargs={"use_neighbor_cache": use_cache}, **SMALL)
+        model.learn(400)
+        return model.policy.state_dict()
+
+    fast, brute = train(True), train(False)
+    for name, value in fast.items():
+        assert th.equal(value, brute[name]), name

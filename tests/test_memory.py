@@ -238,3 +238,54 @@ def test_default_softmin_temperature_makes_weights_scale_free():
 def test_unknown_weighting_is_refused():
     with pytest.raises(ValueError, match="neighbor_weighting"):
         neighbor_weights(th.zeros(1, 2), th.ones(1, 2, dtype=th.bool), "gaussian")
+
+
+@pytest.mark.parametrize("key", ["state", "state_action"])
+def test_neighbor_cache_equals_brute_force_through_ring_overwrites(key):
+    rng = np.random.default_rng(5)
+    cached = EpisodicMemory(60, 3, obs_dim=4, action_dim=2, key_dim=3, seed=2, n_neighbors=3, cached_keys=(key,))
+    brute = EpisodicMemory(60, 3, obs_dim=4, action_dim=2, key_dim=3, seed=2)
+    for n_writes in (40, 100, 250):  # before, at and well past the first wrap
+        state = rng.bit_generator.state
+        fill_random(cached, n_writes, rng, end_prob=0.05)
+        rng.bit_generator.state = state
+        labels, steps = fill_random(brute, n_writes, rng, end_prob=0.05)
+        slots = th.arange(cached.n_slots)
+        fast = cached.slot_neighbors(slots, key)
+        episode, step = brute.slot_meta(slots)
+        reference = brute.nearest(brute.keys(key), key, 3, episode, step)
+        assert th.equal(fast.index, reference.index)
+        assert th.equal(fast.valid, reference.valid)
+        assert th.allclose(fast.distance, reference.distance)
+
+
+def test_successor_neighbors_equal_a_search_from_the_next_step():
+    rng = np.random.default_rng(6)
+    memory = EpisodicMemory(50, 2, obs_dim=3, action_dim=1, key_dim=3, n_neighbors=2, cached_keys=("state",))
+    fill_random(memory, 130, rng, end_prob=0.1)
+    slots = th.arange(memory.n_slots)
+    n_cols = memory.n_columns
+    successor = ((slots // n_cols + 1) % memory.capacity) * n_cols + slots % n_cols
+    episode, step = memory.slot_meta(slots)
+    # a next state: the successor's state within an episode, a fresh point at episode ends
+    next_obs = memory.observations.view(-1, 3)[successor].clone()
+    ends = (memory.slot_meta(successor)[0] != episode) | (memory.slot_meta(successor)[1] != step + 1)
+    next_obs[ends] = th.as_tensor(rng.normal(size=(int(ends.sum()), 3)) * 3 + 5, dtype=th.float32)
+    fast = memory.successor_neighbors(slots, next_obs)
+    reference = memory.nearest(memory.state_key(next_obs), "state", 2, episode, step + 1)
+    assert ends.any() and (~ends).any()
+    assert th.equal(fast.index, reference.index)
+    assert th.allclose(fast.distance, reference.distance, atol=1e-6)
+
+
+def test_state_dict_round_trip_keeps_retrieval_identical():
+    rng = np.random.default_rng(7)
+    memory = EpisodicMemory(40, 2, obs_dim=3, action_dim=1, key_dim=4, n_neighbors=2, cached_keys=("state", "state_action"))
+    fill_random(memory, 70, rng)
+    restored = EpisodicMemory.from_state_dict(memory.state_dict())
+    queries = th.as_tensor(rng.normal(size=(10, 4)) * 3, dtype=th.float32)
+    for key in ("state", "state_action"):
+        a, b = memory.nearest(queries, key, 2), restored.nearest(queries, key, 2)
+        assert th.equal(a.index, b.index) and th.equal(a.distance, b.distance)
+        slots = th.arange(memory.n_slots)
+        assert th.equal(memory.slot_neighbors(slots, key).index, restored.slot_neighbors(slots, key).index)

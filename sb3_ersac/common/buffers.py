@@ -70,6 +70,9 @@ class EpisodicReplayBuffer(ReplayBuffer):
     :param use_past_state: Append the past-state block to the observations (False: expanded reward only)
     :param gamma: Discount of the neighbours' returns
     :param seed: Seed of the random projections (``None``: random)
+    :param use_neighbor_cache: keep each slot's nearest neighbours up to date on ``add`` and read
+        them when sampling (exact, and much faster than searching every sampled batch); False
+        searches every batch by brute force (the reference the cache is tested against)
     """
 
     def __init__(
@@ -92,6 +95,7 @@ class EpisodicReplayBuffer(ReplayBuffer):
         use_past_state: bool = True,
         gamma: float = 0.99,
         seed: int | None = None,
+        use_neighbor_cache: bool = True,
     ) -> None:
         check_box_spaces("EpisodicReplayBuffer", observation_space, action_space)
         if optimize_memory_usage:
@@ -126,7 +130,15 @@ class EpisodicReplayBuffer(ReplayBuffer):
         if seed is None:
             seed = int(np.random.default_rng().integers(2**31))
         obs_dim = int(np.prod(self.obs_shape))
-        self.memory = EpisodicMemory(buffer_size, n_envs, obs_dim, self.action_dim, key_dim, gamma, seed, self.device)
+        cached_keys: tuple[str, ...] = ()
+        if use_neighbor_cache:
+            needed = {"state"} if use_past_state else set()
+            if self.eta != 0:
+                needed.add(reward_key)
+            cached_keys = tuple(sorted(needed))
+        self.memory = EpisodicMemory(
+            buffer_size, n_envs, obs_dim, self.action_dim, key_dim, gamma, seed, self.device, self.n_neighbors, cached_keys
+        )
         self.layout = PastBlockLayout(obs_dim, self.action_dim, self.n_neighbors, self.trajectory_length)
         self._stats: dict[str, float] = {}
         self._n_stats = 0
@@ -175,10 +187,11 @@ class EpisodicReplayBuffer(ReplayBuffer):
         state_neighbors = None
         if self.use_past_state:
             # s^p(s_t) excludes the slot itself and later; s^p(s_{t+1}) excludes step t+1 on.
-            state_keys = memory.state_keys.view(-1, memory.key_dim)[slots]
-            observations, state_neighbors = self._expand(observations, state_keys, episode, step)
-            next_keys = memory.state_key(th.as_tensor(raw_next_obs, dtype=th.float32, device=self.device))
-            next_observations, _ = self._expand(next_observations, next_keys, episode, step + 1)
+            state_neighbors = memory.slot_neighbors(slots, "state")
+            observations = self._past_state(observations, state_neighbors, episode, step)
+            raw_next = th.as_tensor(raw_next_obs, dtype=th.float32, device=self.device)
+            next_neighbors = memory.successor_neighbors(slots, raw_next)
+            next_observations = self._past_state(next_observations, next_neighbors, episode, step + 1)
             stats["neighbor_distance"], stats["valid_neighbors"] = self._distance_stats(state_neighbors)
         if self.eta != 0:
             past_reward, reward_neighbors = self._past_reward(slots, episode, step, state_neighbors, env)
@@ -192,14 +205,14 @@ class EpisodicReplayBuffer(ReplayBuffer):
         self._accumulate(stats)
         return ReplayBufferSamples(observations, actions, next_observations, dones, rewards)
 
-    def _expand(
-        self, observations: th.Tensor, keys: th.Tensor, episode: th.Tensor | None, from_step: th.Tensor | None
-    ) -> tuple[th.Tensor, Neighbors]:
-        neighbors = self.memory.nearest(keys, "state", self.n_neighbors, episode, from_step)
+    def _past_state(
+        self, observations: th.Tensor, neighbors: Neighbors, episode: th.Tensor | None, from_step: th.Tensor | None
+    ) -> th.Tensor:
+        """``s^e = [s ; s^p]``: the neighbours' trajectories, cut where the query's episode reaches ``from_step``."""
         trajectories = self.memory.trajectories(neighbors, self.trajectory_length, episode, from_step)
         weights = neighbor_weights(neighbors.distance, neighbors.valid, self.neighbor_weighting, self.temperature)
         steps = th.cat([trajectories.observations, trajectories.actions], dim=-1)
-        return self.layout.pack(observations, steps, trajectories.mask, weights), neighbors
+        return self.layout.pack(observations, steps, trajectories.mask, weights)
 
     def _past_reward(
         self,
@@ -214,9 +227,7 @@ class EpisodicReplayBuffer(ReplayBuffer):
         if self.reward_key == "state" and state_neighbors is not None:
             neighbors = state_neighbors
         else:
-            key_table = memory.state_keys if self.reward_key == "state" else memory.state_action_keys
-            keys = key_table.view(-1, memory.key_dim)[slots]
-            neighbors = memory.nearest(keys, self.reward_key, self.n_neighbors, episode, step)
+            neighbors = memory.slot_neighbors(slots, self.reward_key)
         if self.return_horizon == "episode":
             returns, valid = memory.stored_returns(neighbors)
             if env is not None and env.norm_reward:
@@ -236,8 +247,8 @@ class EpisodicReplayBuffer(ReplayBuffer):
         """Act-time ``s^e`` for env observations ``(n, obs_dim)`` (no exclusions: the memory
         never holds the current episode's future)."""
         obs = th.as_tensor(np.asarray(observations), dtype=th.float32, device=self.device).reshape(-1, self.layout.obs_dim)
-        expanded, _ = self._expand(obs, self.memory.state_key(obs), None, None)
-        return expanded.cpu().numpy()
+        neighbors = self.memory.nearest(self.memory.state_key(obs), "state", self.n_neighbors)
+        return self._past_state(obs, neighbors, None, None).cpu().numpy()
 
     # ------------------------------------------------------------------ stats
     @staticmethod

@@ -62,6 +62,9 @@ class EpisodicMemory:
     :param gamma: discount of the stored returns
     :param seed: seed of the projections
     :param device: where every tensor lives (the model's device)
+    :param n_neighbors: K of the neighbour cache
+    :param cached_keys: keys whose per-slot K-nearest lists are kept up to date on every write,
+        so sampling reads them instead of searching (``()``: always search by brute force)
     """
 
     def __init__(
@@ -74,6 +77,8 @@ class EpisodicMemory:
         gamma: float = 0.99,
         seed: int = 0,
         device: th.device | str = "cpu",
+        n_neighbors: int = 2,
+        cached_keys: tuple[KeyName, ...] = (),
     ) -> None:
         self.capacity = capacity
         self.n_columns = n_columns
@@ -101,6 +106,14 @@ class EpisodicMemory:
         self.state_keys = th.zeros(*shape, key_dim, **kw)
         self.state_action_keys = th.zeros(*shape, key_dim, **kw)
         self.n_rows_written = 0  # rows [0, n_rows_written) hold data: the ring fills in order
+
+        # Per slot, its K nearest slots under the sampling exclusions (own slot and own episode's
+        # later slots), sorted by distance; index -1 / distance inf where fewer exist.
+        self.n_neighbors = n_neighbors
+        self.cached_keys = tuple(cached_keys)
+        n_slots = capacity * n_columns
+        self.cache_index = {key: th.full((n_slots, n_neighbors), -1, dtype=th.long, **kw) for key in self.cached_keys}
+        self.cache_distance = {key: th.full((n_slots, n_neighbors), math.inf, **kw) for key in self.cached_keys}
 
         self.open_episode = th.arange(n_columns, dtype=th.long)  # per column, on the CPU
         self.open_step = th.zeros(n_columns, dtype=th.long)
@@ -137,7 +150,9 @@ class EpisodicMemory:
         self.episode_return[row, columns] = float("nan")
         self.state_keys[row, columns] = self.state_key(observations)
         self.state_action_keys[row, columns] = self.state_action_key(observations, actions)
+        overwrote = row < self.n_rows_written
         self.n_rows_written = max(self.n_rows_written, row + 1)
+        self._update_neighbor_cache(row, observations.shape[0], overwrote)
 
         self.open_step[columns] += 1
         for column in th.nonzero(episode_ends.cpu(), as_tuple=False).flatten().tolist():
@@ -176,8 +191,11 @@ class EpisodicMemory:
 
     def keys(self, key: KeyName) -> th.Tensor:
         """All stored keys of one kind, flat: ``(n_slots, key_dim)``."""
+        return self._key_table(key)[: self.n_slots]
+
+    def _key_table(self, key: KeyName) -> th.Tensor:
         table = self.state_keys if key == "state" else self.state_action_keys
-        return table[: self.n_rows_written].reshape(-1, self.key_dim)
+        return table.view(-1, self.key_dim)
 
     def nearest(
         self,
@@ -187,7 +205,7 @@ class EpisodicMemory:
         exclude_episode: th.Tensor | None = None,
         exclude_from_step: th.Tensor | None = None,
     ) -> Neighbors:
-        """Exact L2 k-NN of ``queries`` ``(B, key_dim)`` over the stored keys.
+        """Exact L2 k-NN of ``queries`` ``(B, key_dim)`` over the stored keys, by brute force.
 
         A slot of episode ``exclude_episode[b]`` at step ``>= exclude_from_step[b]`` is not a
         candidate for query ``b`` (the query's own slot and its episode's future). Exclusions
@@ -199,8 +217,8 @@ class EpisodicMemory:
         n_keep = min(k + _RERANK_MARGIN, n)
         best_score = th.full((batch, n_keep), math.inf, device=self.device)
         best_index = th.zeros((batch, n_keep), dtype=th.long, device=self.device)
-        episode = self.episode[: self.n_rows_written].reshape(-1)
-        step = self.step[: self.n_rows_written].reshape(-1)
+        episode = self.episode.view(-1)[:n]
+        step = self.step.view(-1)[:n]
         block = max(1, _BLOCK_ELEMENTS // max(batch, 1))
         for start in range(0, n, block):
             stop = min(start + block, n)
@@ -214,23 +232,108 @@ class EpisodicMemory:
                 excluded = excluded | (own & later)
             score = score.masked_fill(excluded, math.inf)
             index = th.arange(start, stop, device=self.device).expand(batch, -1)
-            score = th.cat([best_score, score], dim=1)
-            index = th.cat([best_index, index], dim=1)
+            if start > 0:
+                score = th.cat([best_score, score], dim=1)
+                index = th.cat([best_index, index], dim=1)
             best_score, order = th.topk(score, n_keep, dim=1, largest=False)
             best_index = th.gather(index, 1, order)
 
         shortlisted = th.isfinite(best_score)
-        distance = (keys[best_index] - queries.unsqueeze(1)).norm(dim=-1) if n else best_score
-        distance = distance.masked_fill(~shortlisted, math.inf)
-        distance, order = th.sort(distance, dim=1)
-        index = th.gather(best_index, 1, order)
         if n_keep < k:  # fewer stored slots than K
             pad = k - n_keep
-            distance = th.cat([distance, th.full((batch, pad), math.inf, device=self.device)], dim=1)
-            index = th.cat([index, th.zeros((batch, pad), dtype=th.long, device=self.device)], dim=1)
-        distance, index = distance[:, :k], index[:, :k]
+            best_index = th.cat([best_index, th.zeros((batch, pad), dtype=th.long, device=self.device)], dim=1)
+            shortlisted = th.cat([shortlisted, th.zeros((batch, pad), dtype=th.bool, device=self.device)], dim=1)
+        chosen = self._with_exact_distances(queries, key, best_index, shortlisted)
+        return Neighbors(index=chosen.index[:, :k], distance=chosen.distance[:, :k], valid=chosen.valid[:, :k])
+
+    def _with_exact_distances(self, queries: th.Tensor, key: KeyName, index: th.Tensor, valid: th.Tensor) -> Neighbors:
+        """Exact ``|q - k|`` of chosen slots, sorted; the one path for cached and searched lists."""
+        index = index.masked_fill(~valid, 0)
+        distance = (self._key_table(key)[index] - queries.unsqueeze(1)).norm(dim=-1).masked_fill(~valid, math.inf)
+        distance, order = th.sort(distance, dim=1, stable=True)
+        index = th.gather(index, 1, order)
         valid = th.isfinite(distance)
         return Neighbors(index=index.masked_fill(~valid, 0), distance=distance, valid=valid)
+
+    def slot_neighbors(self, slots: th.Tensor, key: KeyName) -> Neighbors:
+        """The K nearest of stored slots (flat indices), excluding each slot and its episode's
+        later slots: read from the cache where the key is cached, else searched."""
+        queries = self._key_table(key)[slots]
+        if key in self.cached_keys:
+            index = self.cache_index[key][slots]
+            return self._with_exact_distances(queries, key, index, index >= 0)
+        episode, step = self.slot_meta(slots)
+        return self.nearest(queries, key, self.n_neighbors, episode, step)
+
+    def successor_neighbors(self, slots: th.Tensor, next_observations: th.Tensor) -> Neighbors:
+        """State-key neighbours of each slot's next state, excluding its episode from step t+1 on.
+
+        Where the successor slot is stored (same episode, next step) its state is the next state
+        and its own list is the answer; at episode ends and at the newest slot the next state is
+        not stored and is searched.
+        """
+        n_cols = self.n_columns
+        successor = ((slots // n_cols + 1) % self.capacity) * n_cols + slots % n_cols
+        episode, step = self.slot_meta(slots)
+        successor_episode, successor_step = self.slot_meta(successor)
+        stored = (successor_episode == episode) & (successor_step == step + 1)
+        neighbors = self.slot_neighbors(successor, "state")
+        missing = th.nonzero(~stored).squeeze(1)
+        if missing.numel():
+            searched = self.nearest(
+                self.state_key(next_observations[missing]), "state", self.n_neighbors, episode[missing], step[missing] + 1
+            )
+            neighbors.index[missing] = searched.index
+            neighbors.distance[missing] = searched.distance
+            neighbors.valid[missing] = searched.valid
+        return neighbors
+
+    def _update_neighbor_cache(self, row: int, n_written: int, overwrote: bool) -> None:
+        """Keep every cached list exact after writing ``n_written`` slots of ``row``.
+
+        The new slots get full searches; they enter the lists they beat, except those of their
+        own episode's earlier slots (a new slot is their future); lists that held an overwritten
+        slot are searched again over the current memory.
+        """
+        k, n = self.n_neighbors, self.n_slots
+        new = th.arange(row * self.n_columns, row * self.n_columns + n_written, device=self.device)
+        episode = self.episode.view(-1)[:n]
+        step = self.step.view(-1)[:n]
+        for key in self.cached_keys:
+            index, distance = self.cache_index[key], self.cache_distance[key]
+            if overwrote:
+                stale = (index[:n].unsqueeze(-1) == new).any(-1).any(-1)
+                stale[new] = False
+            keys = self.keys(key)
+            queries = keys[new]
+            own = self.nearest(queries, key, k, episode[new], step[new])
+            index[new] = own.index.masked_fill(~own.valid, -1)
+            distance[new] = own.distance
+
+            # Shortlist by the cheap expansion of |q - k|^2 with a margin above its float32 error.
+            key_norm = (keys * keys).sum(1)
+            query_norm = key_norm[new]
+            approx = th.addmm(key_norm.unsqueeze(0) + query_norm.unsqueeze(1), queries, keys.T, alpha=-2.0)
+            margin = 1e-5 * (key_norm.unsqueeze(0) + query_norm.unsqueeze(1)) + 1e-12
+            candidate = (approx <= distance[:n, k - 1].square().unsqueeze(0) + margin) & (episode >= 0).unsqueeze(0)
+            candidate &= episode.unsqueeze(0) != episode[new].unsqueeze(1)
+            candidate[:, new] = False
+            for j in range(n_written):
+                rows = th.nonzero(candidate[j]).squeeze(1)
+                exact = (keys[rows] - queries[j]).norm(dim=-1)
+                beats = exact < distance[rows, k - 1]
+                rows, exact = rows[beats], exact[beats]
+                merged_index = th.cat([index[rows], new[j].expand(rows.numel(), 1)], dim=1)
+                merged_distance, order = th.sort(th.cat([distance[rows], exact.unsqueeze(1)], dim=1), dim=1, stable=True)
+                index[rows] = th.gather(merged_index, 1, order)[:, :k]
+                distance[rows] = merged_distance[:, :k]
+
+            if overwrote:
+                rows = th.nonzero(stale).squeeze(1)
+                if rows.numel():
+                    again = self.nearest(keys[rows], key, k, episode[rows], step[rows])
+                    index[rows] = again.index.masked_fill(~again.valid, -1)
+                    distance[rows] = again.distance
 
     def trajectories(
         self,
@@ -296,12 +399,17 @@ class EpisodicMemory:
         }
         tensors["state_projection"] = self.state_projection.cpu()
         tensors["state_action_projection"] = self.state_action_projection.cpu()
+        for key in self.cached_keys:
+            tensors[f"cache_index_{key}"] = self.cache_index[key][: self.n_slots].cpu()
+            tensors[f"cache_distance_{key}"] = self.cache_distance[key][: self.n_slots].cpu()
         return {
             **tensors,
             "capacity": self.capacity,
             "n_columns": self.n_columns,
             "gamma": self.gamma,
             "next_episode_id": self.next_episode_id,
+            "n_neighbors": self.n_neighbors,
+            "cached_keys": ",".join(self.cached_keys),
         }
 
     @classmethod
@@ -310,7 +418,11 @@ class EpisodicMemory:
         obs_dim = state["observations"].shape[-1]
         action_dim = state["actions"].shape[-1]
         key_dim = state["state_keys"].shape[-1]
-        memory = cls(state["capacity"], state["n_columns"], obs_dim, action_dim, key_dim, state["gamma"], 0, device)
+        cached_keys = tuple(key for key in state["cached_keys"].split(",") if key)
+        memory = cls(
+            state["capacity"], state["n_columns"], obs_dim, action_dim, key_dim, state["gamma"], 0, device,
+            state["n_neighbors"], cached_keys,
+        )  # fmt: skip
         memory.state_projection = state["state_projection"].to(memory.device)
         memory.state_action_projection = state["state_action_projection"].to(memory.device)
         rows = state["observations"].shape[0]
@@ -326,6 +438,9 @@ class EpisodicMemory:
         ):
             getattr(memory, name)[:rows] = state[name].to(memory.device)
         memory.n_rows_written = rows
+        for key in cached_keys:
+            memory.cache_index[key][: memory.n_slots] = state[f"cache_index_{key}"].to(memory.device)
+            memory.cache_distance[key][: memory.n_slots] = state[f"cache_distance_{key}"].to(memory.device)
         memory.next_episode_id = int(state["next_episode_id"])
         memory.start_new_episodes()
         return memory
