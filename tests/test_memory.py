@@ -289,3 +289,20 @@ def test_state_dict_round_trip_keeps_retrieval_identical():
         assert th.equal(a.index, b.index) and th.equal(a.distance, b.distance)
         slots = th.arange(memory.n_slots)
         assert th.equal(memory.slot_neighbors(slots, key).index, restored.slot_neighbors(slots, key).index)
+
+
+def test_deferred_cache_rebuild_equals_incremental_updates():
+    rng = np.random.default_rng(8)
+    incremental = EpisodicMemory(40, 2, obs_dim=3, action_dim=1, key_dim=3, n_neighbors=2, cached_keys=("state",))
+    bulk = EpisodicMemory(40, 2, obs_dim=3, action_dim=1, key_dim=3, n_neighbors=2, cached_keys=("state",))
+    state = rng.bit_generator.state
+    fill_random(incremental, 90, rng)
+    rng.bit_generator.state = state
+    with bulk.deferred_cache_updates(block_size=7):
+        fill_random(bulk, 90, rng)
+    slots = th.arange(bulk.n_slots)
+    assert th.equal(incremental.slot_neighbors(slots, "state").index, bulk.slot_neighbors(slots, "state").index)
+    fill_random(bulk, 30, rng)  # and incremental updates carry on from the rebuilt cache
+    episode, step = bulk.slot_meta(slots)
+    reference = bulk.nearest(bulk.keys("state"), "state", 2, episode, step)
+    assert th.equal(bulk.slot_neighbors(slots, "state").index, reference.index)

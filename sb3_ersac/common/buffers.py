@@ -190,7 +190,9 @@ class EpisodicReplayBuffer(ReplayBuffer):
             state_neighbors = memory.slot_neighbors(slots, "state")
             observations = self._past_state(observations, state_neighbors, episode, step)
             raw_next = th.as_tensor(raw_next_obs, dtype=th.float32, device=self.device)
-            next_neighbors = memory.successor_neighbors(slots, raw_next)
+            # The TD target multiplies every next-state term by (1 - done): a terminal next state
+            # is not searched and gets an all-masked block.
+            next_neighbors = memory.successor_neighbors(slots, raw_next, needed=dones.squeeze(1) == 0)
             next_observations = self._past_state(next_observations, next_neighbors, episode, step + 1)
             stats["neighbor_distance"], stats["valid_neighbors"] = self._distance_stats(state_neighbors)
         if self.eta != 0:
@@ -233,7 +235,7 @@ class EpisodicReplayBuffer(ReplayBuffer):
             if env is not None and env.norm_reward:
                 returns = returns / math.sqrt(float(env.ret_rms.var) + env.epsilon)
         else:
-            trajectories = memory.trajectories(neighbors, self.return_horizon, episode, step)
+            trajectories = memory.trajectories(neighbors, self.return_horizon, episode, step, with_states=False)
             if env is not None and env.norm_reward:
                 # Normalise each neighbour reward as SB3 normalises the sampled ones.
                 normalized = env.normalize_reward(trajectories.rewards.cpu().numpy())

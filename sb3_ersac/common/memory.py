@@ -13,6 +13,8 @@ wraps and overwrites old rows.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Literal
 
@@ -28,6 +30,9 @@ KeyName = Literal["state", "state_action"]
 _RERANK_MARGIN = 8
 # Upper bound on the elements of one (queries x candidates) score block.
 _BLOCK_ELEMENTS = 1 << 22
+# Cached lists hold K + this many neighbours, so a list that loses entries to overwrites
+# still holds its exact K nearest and needs a new search only rarely.
+_CACHE_SLACK = 2
 # The NEC kernel 1 / (d^2 + delta).
 _INVERSE_DELTA = 1e-3
 
@@ -45,8 +50,8 @@ class Neighbors:
 class Trajectories:
     """``length`` steps of each neighbour's own episode, starting at the neighbour."""
 
-    observations: th.Tensor  # (B, K, d, obs_dim)
-    actions: th.Tensor  # (B, K, d, action_dim)
+    observations: th.Tensor | None  # (B, K, d, obs_dim)
+    actions: th.Tensor | None  # (B, K, d, action_dim)
     rewards: th.Tensor  # (B, K, d)
     mask: th.Tensor  # (B, K, d) bool; never crosses an episode end or an overwritten row
 
@@ -107,13 +112,21 @@ class EpisodicMemory:
         self.state_action_keys = th.zeros(*shape, key_dim, **kw)
         self.n_rows_written = 0  # rows [0, n_rows_written) hold data: the ring fills in order
 
-        # Per slot, its K nearest slots under the sampling exclusions (own slot and own episode's
-        # later slots), sorted by distance; index -1 / distance inf where fewer exist.
+        # Per slot, its nearest slots under the sampling exclusions (own slot and own episode's
+        # later slots), sorted by distance, index -1 / distance inf past the end; and a bound:
+        # every eligible slot nearer than it is in the list. The first K are the exact K nearest
+        # while the list holds at least K entries.
         self.n_neighbors = n_neighbors
         self.cached_keys = tuple(cached_keys)
-        n_slots = capacity * n_columns
-        self.cache_index = {key: th.full((n_slots, n_neighbors), -1, dtype=th.long, **kw) for key in self.cached_keys}
-        self.cache_distance = {key: th.full((n_slots, n_neighbors), math.inf, **kw) for key in self.cached_keys}
+        n_slots, length = capacity * n_columns, n_neighbors + _CACHE_SLACK
+        self.cache_index = {key: th.full((n_slots, length), -1, dtype=th.long, **kw) for key in self.cached_keys}
+        self.cache_distance = {key: th.full((n_slots, length), math.inf, **kw) for key in self.cached_keys}
+        self.cache_bound = {key: th.full((n_slots,), math.inf, **kw) for key in self.cached_keys}
+        # 0.5 ((1 - eps) |k|^2 - bound^2): slot j enters this list if q.k >= threshold - 0.5 (1 - eps) |q|^2,
+        # i.e. |q - k|^2 <= bound^2 with a margin above the float32 error of the expansion.
+        self.cache_threshold = {key: th.full((n_slots,), -math.inf, **kw) for key in self.cached_keys}
+        self.key_norms = {key: th.zeros(n_slots, **kw) for key in ("state", "state_action")}  # |k|^2
+        self._cache_deferred = False
 
         self.open_episode = th.arange(n_columns, dtype=th.long)  # per column, on the CPU
         self.open_step = th.zeros(n_columns, dtype=th.long)
@@ -150,9 +163,14 @@ class EpisodicMemory:
         self.episode_return[row, columns] = float("nan")
         self.state_keys[row, columns] = self.state_key(observations)
         self.state_action_keys[row, columns] = self.state_action_key(observations, actions)
+        written = th.arange(row * self.n_columns, row * self.n_columns + observations.shape[0], device=self.device)
+        for key in ("state", "state_action"):
+            new_keys = self._key_table(key)[written]
+            self.key_norms[key][written] = (new_keys * new_keys).sum(1)
         overwrote = row < self.n_rows_written
         self.n_rows_written = max(self.n_rows_written, row + 1)
-        self._update_neighbor_cache(row, observations.shape[0], overwrote)
+        if not self._cache_deferred:
+            self._update_neighbor_cache(row, observations.shape[0], overwrote)
 
         self.open_step[columns] += 1
         for column in th.nonzero(episode_ends.cpu(), as_tuple=False).flatten().tolist():
@@ -219,24 +237,24 @@ class EpisodicMemory:
         best_index = th.zeros((batch, n_keep), dtype=th.long, device=self.device)
         episode = self.episode.view(-1)[:n]
         step = self.step.view(-1)[:n]
+        norms = self.key_norms[key][:n]
         block = max(1, _BLOCK_ELEMENTS // max(batch, 1))
         for start in range(0, n, block):
             stop = min(start + block, n)
-            candidates = keys[start:stop]
             # |k|^2 - 2 q.k orders candidates as |q - k|^2 does; used only to shortlist.
-            score = th.addmm((candidates * candidates).sum(1).unsqueeze(0), queries, candidates.T, alpha=-2.0)
-            excluded = (episode[start:stop] < 0).unsqueeze(0)
+            score = th.addmm(norms[start:stop].unsqueeze(0), queries, keys[start:stop].T, alpha=-2.0)
             if exclude_episode is not None:
                 own = episode[start:stop].unsqueeze(0) == exclude_episode.unsqueeze(1)
                 later = step[start:stop].unsqueeze(0) >= exclude_from_step.unsqueeze(1)
-                excluded = excluded | (own & later)
-            score = score.masked_fill(excluded, math.inf)
-            index = th.arange(start, stop, device=self.device).expand(batch, -1)
-            if start > 0:
-                score = th.cat([best_score, score], dim=1)
-                index = th.cat([best_index, index], dim=1)
-            best_score, order = th.topk(score, n_keep, dim=1, largest=False)
-            best_index = th.gather(index, 1, order)
+                score = score.masked_fill(own & later, math.inf)
+            top = th.topk(score, min(n_keep, stop - start), dim=1, largest=False)
+            if start == 0:
+                best_score, best_index = top.values, top.indices
+            else:
+                score = th.cat([best_score, top.values], dim=1)
+                index = th.cat([best_index, top.indices + start], dim=1)
+                best_score, order = th.topk(score, n_keep, dim=1, largest=False)
+                best_index = th.gather(index, 1, order)
 
         shortlisted = th.isfinite(best_score)
         if n_keep < k:  # fewer stored slots than K
@@ -260,17 +278,20 @@ class EpisodicMemory:
         later slots: read from the cache where the key is cached, else searched."""
         queries = self._key_table(key)[slots]
         if key in self.cached_keys:
-            index = self.cache_index[key][slots]
+            index = self.cache_index[key][slots, : self.n_neighbors]
             return self._with_exact_distances(queries, key, index, index >= 0)
         episode, step = self.slot_meta(slots)
         return self.nearest(queries, key, self.n_neighbors, episode, step)
 
-    def successor_neighbors(self, slots: th.Tensor, next_observations: th.Tensor) -> Neighbors:
+    def successor_neighbors(
+        self, slots: th.Tensor, next_observations: th.Tensor, needed: th.Tensor | None = None
+    ) -> Neighbors:
         """State-key neighbours of each slot's next state, excluding its episode from step t+1 on.
 
         Where the successor slot is stored (same episode, next step) its state is the next state
         and its own list is the answer; at episode ends and at the newest slot the next state is
-        not stored and is searched.
+        not stored and is searched, for the rows where ``needed`` (default: all) is True; the
+        others come back invalid.
         """
         n_cols = self.n_columns
         successor = ((slots // n_cols + 1) % self.capacity) * n_cols + slots % n_cols
@@ -278,7 +299,10 @@ class EpisodicMemory:
         successor_episode, successor_step = self.slot_meta(successor)
         stored = (successor_episode == episode) & (successor_step == step + 1)
         neighbors = self.slot_neighbors(successor, "state")
-        missing = th.nonzero(~stored).squeeze(1)
+        neighbors.valid &= stored.unsqueeze(1)
+        neighbors.distance.masked_fill_(~neighbors.valid, math.inf)
+        search = ~stored if needed is None else ~stored & needed
+        missing = th.nonzero(search).squeeze(1)
         if missing.numel():
             searched = self.nearest(
                 self.state_key(next_observations[missing]), "state", self.n_neighbors, episode[missing], step[missing] + 1
@@ -291,49 +315,114 @@ class EpisodicMemory:
     def _update_neighbor_cache(self, row: int, n_written: int, overwrote: bool) -> None:
         """Keep every cached list exact after writing ``n_written`` slots of ``row``.
 
-        The new slots get full searches; they enter the lists they beat, except those of their
-        own episode's earlier slots (a new slot is their future); lists that held an overwritten
-        slot are searched again over the current memory.
+        Overwritten slots leave the lists that held them (a list left with fewer than K is
+        searched again). Each new slot gets its own list from one pass over the stored keys
+        (it has no later slot yet, so only itself is excluded), and enters the lists whose bound
+        it beats, except those of its own episode's earlier slots (it is their future).
         """
         k, n = self.n_neighbors, self.n_slots
+        length = k + _CACHE_SLACK
         new = th.arange(row * self.n_columns, row * self.n_columns + n_written, device=self.device)
         episode = self.episode.view(-1)[:n]
-        step = self.step.view(-1)[:n]
         for key in self.cached_keys:
-            index, distance = self.cache_index[key], self.cache_distance[key]
             if overwrote:
-                stale = (index[:n].unsqueeze(-1) == new).any(-1).any(-1)
-                stale[new] = False
+                self._drop_from_lists(key, new, n)
             keys = self.keys(key)
             queries = keys[new]
-            own = self.nearest(queries, key, k, episode[new], step[new])
-            index[new] = own.index.masked_fill(~own.valid, -1)
-            distance[new] = own.distance
+            norms = self.key_norms[key][:n]
+            dots = queries @ keys.T  # (n_written, n)
 
-            # Shortlist by the cheap expansion of |q - k|^2 with a margin above its float32 error.
-            key_norm = (keys * keys).sum(1)
-            query_norm = key_norm[new]
-            approx = th.addmm(key_norm.unsqueeze(0) + query_norm.unsqueeze(1), queries, keys.T, alpha=-2.0)
-            margin = 1e-5 * (key_norm.unsqueeze(0) + query_norm.unsqueeze(1)) + 1e-12
-            candidate = (approx <= distance[:n, k - 1].square().unsqueeze(0) + margin) & (episode >= 0).unsqueeze(0)
-            candidate &= episode.unsqueeze(0) != episode[new].unsqueeze(1)
-            candidate[:, new] = False
+            n_keep = min(length + 1 + _RERANK_MARGIN, n)
+            shortlist = th.topk(norms.unsqueeze(0) - 2 * dots, n_keep, dim=1, largest=False).indices
+            exact = (keys[shortlist] - queries.unsqueeze(1)).norm(dim=-1)
+            exact = exact.masked_fill(shortlist == new.unsqueeze(1), math.inf)  # not its own neighbour
+            exact, order = th.sort(exact, dim=1, stable=True)
+            shortlist = th.gather(shortlist, 1, order)
+            found = min(length, n_keep)
+            listed = th.full((n_written, length), -1, dtype=th.long, device=self.device)
+            listed_distance = th.full((n_written, length), math.inf, device=self.device)
+            listed[:, :found] = shortlist[:, :found].masked_fill(~th.isfinite(exact[:, :found]), -1)
+            listed_distance[:, :found] = exact[:, :found]
+            self.cache_index[key][new] = listed
+            self.cache_distance[key][new] = listed_distance
+            # every slot nearer than the (L+1)-th is listed; inf when all eligible slots are
+            self.cache_bound[key][new] = exact[:, length] if n_keep > length else math.inf
+            self._refresh_threshold(key, new)
+
+            rhs = self.cache_threshold[key][:n].unsqueeze(0) - 0.5 * (1 - 1e-5) * norms[new].unsqueeze(1)
+            candidate = dots >= rhs
             for j in range(n_written):
                 rows = th.nonzero(candidate[j]).squeeze(1)
-                exact = (keys[rows] - queries[j]).norm(dim=-1)
-                beats = exact < distance[rows, k - 1]
-                rows, exact = rows[beats], exact[beats]
-                merged_index = th.cat([index[rows], new[j].expand(rows.numel(), 1)], dim=1)
-                merged_distance, order = th.sort(th.cat([distance[rows], exact.unsqueeze(1)], dim=1), dim=1, stable=True)
-                index[rows] = th.gather(merged_index, 1, order)[:, :k]
-                distance[rows] = merged_distance[:, :k]
-
-            if overwrote:
-                rows = th.nonzero(stale).squeeze(1)
+                # not its own episode's earlier slots (it is their future), nor this row's new slots
+                rows = rows[(episode[rows] != episode[new[j]]) & (rows.unsqueeze(1) != new).all(1)]
                 if rows.numel():
-                    again = self.nearest(keys[rows], key, k, episode[rows], step[rows])
-                    index[rows] = again.index.masked_fill(~again.valid, -1)
-                    distance[rows] = again.distance
+                    self._insert(key, rows, new[j], (keys[rows] - queries[j]).norm(dim=-1))
+
+    @contextmanager
+    def deferred_cache_updates(self, block_size: int = 512) -> Iterator[None]:
+        """Write many transitions without maintaining the cache, then rebuild it in one pass of
+        batched searches (for pre-filling a large memory: far cheaper than one update per write)."""
+        self._cache_deferred = True
+        try:
+            yield
+        finally:
+            self._cache_deferred = False
+            self.rebuild_neighbor_cache(block_size)
+
+    def rebuild_neighbor_cache(self, block_size: int = 512) -> None:
+        """Recompute every cached list by brute-force search."""
+        length = self.n_neighbors + _CACHE_SLACK
+        for key in self.cached_keys:
+            for start in range(0, self.n_slots, block_size):
+                rows = th.arange(start, min(start + block_size, self.n_slots), device=self.device)
+                episode, step = self.slot_meta(rows)
+                found = self.nearest(self._key_table(key)[rows], key, length + 1, episode, step)
+                self.cache_index[key][rows] = found.index[:, :length].masked_fill(~found.valid[:, :length], -1)
+                self.cache_distance[key][rows] = found.distance[:, :length]
+                self.cache_bound[key][rows] = found.distance[:, length]
+                self._refresh_threshold(key, rows)
+
+    def _refresh_threshold(self, key: KeyName, rows: th.Tensor) -> None:
+        bound = self.cache_bound[key][rows]
+        self.cache_threshold[key][rows] = 0.5 * ((1 - 1e-5) * self.key_norms[key][rows] - bound.square()) - 1e-12
+
+    def _drop_from_lists(self, key: KeyName, slots: th.Tensor, n: int) -> None:
+        """Remove overwritten ``slots`` from every list; search again where fewer than K remain."""
+        index, distance, bound = self.cache_index[key], self.cache_distance[key], self.cache_bound[key]
+        held = (index[:n].unsqueeze(-1) == slots).any(-1)  # (n, length)
+        rows = th.nonzero(held.any(1)).squeeze(1)
+        if rows.numel() == 0:
+            return
+        keep = ~held[rows]
+        # Stable sort on "dropped" moves the kept entries forward in their distance order.
+        order = th.sort((~keep).to(th.uint8), dim=1, stable=True).indices
+        index[rows] = th.gather(index[rows].masked_fill(~keep, -1), 1, order)
+        distance[rows] = th.gather(distance[rows].masked_fill(~keep, math.inf), 1, order)
+        short = rows[(index[rows, : self.n_neighbors] < 0).any(1) & th.isfinite(bound[rows])]
+        if short.numel():
+            episode, step = self.slot_meta(short)
+            length = self.n_neighbors + _CACHE_SLACK
+            again = self.nearest(self._key_table(key)[short], key, length + 1, episode, step)
+            index[short] = again.index[:, :length].masked_fill(~again.valid[:, :length], -1)
+            distance[short] = again.distance[:, :length]
+            bound[short] = again.distance[:, length]
+            self._refresh_threshold(key, short)
+
+    def _insert(self, key: KeyName, rows: th.Tensor, slot: th.Tensor, slot_distance: th.Tensor) -> None:
+        """Put ``slot`` into the lists of ``rows`` whose bound it beats."""
+        index, distance, bound = self.cache_index[key], self.cache_distance[key], self.cache_bound[key]
+        # A list searched again after an overwrite may hold the new slot already.
+        beats = (slot_distance < bound[rows]) & ~(index[rows] == slot).any(1)
+        rows, slot_distance = rows[beats], slot_distance[beats]
+        merged_distance = th.cat([distance[rows], slot_distance.unsqueeze(1)], dim=1)
+        merged_index = th.cat([index[rows], slot.expand(rows.numel(), 1)], dim=1)
+        merged_distance, order = th.sort(merged_distance, dim=1, stable=True)
+        merged_index = th.gather(merged_index, 1, order)
+        index[rows] = merged_index[:, :-1]
+        distance[rows] = merged_distance[:, :-1]
+        # The entry that fell off the end (inf if the list had room) is the new bound.
+        bound[rows] = th.minimum(bound[rows], merged_distance[:, -1])
+        self._refresh_threshold(key, rows)
 
     def trajectories(
         self,
@@ -341,30 +430,32 @@ class EpisodicMemory:
         length: int,
         cut_episode: th.Tensor | None = None,
         cut_from_step: th.Tensor | None = None,
+        with_states: bool = True,
     ) -> Trajectories:
         """Gather ``length`` steps from each neighbour on, masked at episode ends.
 
         A step that belongs to episode ``cut_episode[b]`` at step ``>= cut_from_step[b]`` is
         masked too: with the query's own episode, it is information acting never has.
+        ``with_states=False`` gathers rewards and mask only.
         """
-        row = neighbors.index // self.n_columns  # (B, K)
-        column = neighbors.index % self.n_columns
+        n_cols = self.n_columns
         offsets = th.arange(length, device=self.device)
-        rows = (row.unsqueeze(-1) + offsets) % self.capacity  # (B, K, d)
-        columns = column.unsqueeze(-1).expand_as(rows)
-        episode = self.episode[rows, columns]
-        step = self.step[rows, columns]
+        # Flat slot of step j of a trajectory: j rows later in the same column, around the ring.
+        flat = (neighbors.index.unsqueeze(-1) + offsets * n_cols) % (self.capacity * n_cols)  # (B, K, d)
+        episode = self.episode.view(-1)[flat]
+        step = self.step.view(-1)[flat]
         mask = neighbors.valid.unsqueeze(-1) & (episode == episode[..., :1]) & (step == step[..., :1] + offsets)
         if cut_episode is not None:
             future = (episode == cut_episode.view(-1, 1, 1)) & (step >= cut_from_step.view(-1, 1, 1))
             mask = mask & ~future
         mask = th.cumprod(mask.to(th.uint8), dim=-1).bool()  # once cut, stays cut
         weight = mask.to(th.float32)
+        observations = actions = None
+        if with_states:
+            observations = self.observations.view(-1, self.obs_dim)[flat] * weight.unsqueeze(-1)
+            actions = self.actions.view(-1, self.action_dim)[flat] * weight.unsqueeze(-1)
         return Trajectories(
-            observations=self.observations[rows, columns] * weight.unsqueeze(-1),
-            actions=self.actions[rows, columns] * weight.unsqueeze(-1),
-            rewards=self.rewards[rows, columns] * weight,
-            mask=mask,
+            observations=observations, actions=actions, rewards=self.rewards.view(-1)[flat] * weight, mask=mask
         )
 
     def discounted_returns(self, trajectories: Trajectories, horizon: int) -> tuple[th.Tensor, th.Tensor]:
@@ -402,6 +493,7 @@ class EpisodicMemory:
         for key in self.cached_keys:
             tensors[f"cache_index_{key}"] = self.cache_index[key][: self.n_slots].cpu()
             tensors[f"cache_distance_{key}"] = self.cache_distance[key][: self.n_slots].cpu()
+            tensors[f"cache_bound_{key}"] = self.cache_bound[key][: self.n_slots].cpu()
         return {
             **tensors,
             "capacity": self.capacity,
@@ -438,9 +530,14 @@ class EpisodicMemory:
         ):
             getattr(memory, name)[:rows] = state[name].to(memory.device)
         memory.n_rows_written = rows
+        slots = th.arange(memory.n_slots, device=memory.device)
+        for key in ("state", "state_action"):
+            memory.key_norms[key][slots] = memory._key_table(key)[slots].square().sum(1)
         for key in cached_keys:
             memory.cache_index[key][: memory.n_slots] = state[f"cache_index_{key}"].to(memory.device)
             memory.cache_distance[key][: memory.n_slots] = state[f"cache_distance_{key}"].to(memory.device)
+            memory.cache_bound[key][: memory.n_slots] = state[f"cache_bound_{key}"].to(memory.device)
+            memory._refresh_threshold(key, slots)
         memory.next_episode_id = int(state["next_episode_id"])
         memory.start_new_episodes()
         return memory

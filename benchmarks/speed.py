@@ -1,0 +1,217 @@
+"""ERSAC vs stock SAC, time per env step, measured side by side in one run.
+
+    python benchmarks/speed.py                        # Hopper-v5, 100k stored transitions
+    python benchmarks/speed.py --fill 1000000 --buffer-size 1000000
+    python benchmarks/speed.py --device cuda
+    python benchmarks/speed.py --retrieval-only       # the memory's queries alone, N in {10k, 100k, 1M}
+
+Both agents get the same settings (paper Table 2: batch 256, 256-256 networks, lr 1e-3,
+ent_coef auto_0.1) and the same pre-filled buffer (random-action transitions of the task), so
+the memory is as full as late in training. Then they train in alternating chunks of env steps,
+so that machine drift hits both alike; the figure is env steps per second over all chunks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import resource
+import time
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from stable_baselines3 import SAC
+from stable_baselines3.common.env_util import make_vec_env
+
+from sb3_ersac import ERSAC
+from sb3_ersac.common.memory import EpisodicMemory
+
+
+def random_transitions(env_id: str, n: int, seed: int) -> dict[str, np.ndarray]:
+    """``n`` transitions of random actions, stored as SB3's buffer stores them."""
+    env = make_vec_env(env_id, n_envs=1, seed=seed)
+    env.action_space.seed(seed)
+    out = {key: [] for key in ("obs", "next_obs", "action", "reward", "done", "truncated")}
+    obs = env.reset()
+    for _ in range(n):
+        action = np.array([env.action_space.sample()])
+        next_obs, reward, done, infos = env.step(action)
+        real_next = infos[0]["terminal_observation"][None] if done[0] else next_obs
+        for key, value in zip(out, (obs, real_next, action, reward, done, [infos[0].get("TimeLimit.truncated", False)])):
+            out[key].append(np.array(value))
+        obs = next_obs
+    return {key: np.stack(value) for key, value in out.items()}
+
+
+def prefill(model, data: dict[str, np.ndarray]) -> float:
+    """Add the transitions to the model's buffer; returns the seconds it took."""
+    start = time.perf_counter()
+    buffer = model.replay_buffer
+    memory = getattr(buffer, "memory", None)
+    context = memory.deferred_cache_updates() if memory is not None else _null()
+    with context:
+        for i in range(len(data["obs"])):
+            infos = [{"TimeLimit.truncated": bool(data["truncated"][i][0])}]
+            buffer.add(data["obs"][i], data["next_obs"][i], data["action"][i], data["reward"][i], data["done"][i], infos)
+    return time.perf_counter() - start
+
+
+class _null:
+    def __enter__(self):
+        return None
+
+    def __exit__(self, *args):
+        return False
+
+
+def time_sampling(model, batch_size: int, repeats: int = 100) -> float:
+    """Milliseconds per ``sample(batch_size)`` of the model's buffer."""
+    model.replay_buffer.sample(batch_size)
+    start = time.perf_counter()
+    for _ in range(repeats):
+        model.replay_buffer.sample(batch_size)
+    return (time.perf_counter() - start) / repeats * 1e3
+
+
+def train_benchmark(args: argparse.Namespace) -> dict:
+    data = random_transitions(args.env, args.fill, args.seed)
+    shared = dict(
+        learning_rate=1e-3,
+        buffer_size=args.buffer_size,
+        learning_starts=args.learning_starts,
+        batch_size=args.batch_size,
+        ent_coef="auto_0.1",
+        policy_kwargs=dict(net_arch=[256, 256]),
+        device=args.device,
+        seed=args.seed,
+    )
+    models = {"sac": SAC("MlpPolicy", args.env, **shared), "ersac": ERSAC("MlpPolicy", args.env, eta=args.eta, **shared)}
+    fill_seconds = {name: prefill(model, data) for name, model in models.items()}
+    for model in models.values():
+        model.learn(args.chunk, reset_num_timesteps=False)  # warm-up: env reset, first updates
+        model.learning_starts = 0
+    seconds = {name: 0.0 for name in models}
+    for _ in range(max(1, args.steps // args.chunk)):
+        for name, model in models.items():
+            start = time.perf_counter()
+            model.learn(args.chunk, reset_num_timesteps=False)
+            seconds[name] += time.perf_counter() - start
+    steps = max(1, args.steps // args.chunk) * args.chunk
+    sample_ms = {name: time_sampling(model, args.batch_size) for name, model in models.items()}
+    memory = models["ersac"].replay_buffer.memory
+    memory_bytes = sum(t.numel() * t.element_size() for t in vars(memory).values() if isinstance(t, th.Tensor))
+    memory_bytes += sum(t.numel() * t.element_size() for d in vars(memory).values() if isinstance(d, dict) for t in d.values())
+    result = {
+        "env": args.env,
+        "gym_version": gym.__version__,
+        "torch_version": th.__version__,
+        "device": args.device,
+        "threads": th.get_num_threads(),
+        "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
+        "stored_transitions": memory.n_slots,
+        "buffer_size": args.buffer_size,
+        "measured_env_steps": steps,
+        "sac_steps_per_s": steps / seconds["sac"],
+        "ersac_steps_per_s": steps / seconds["ersac"],
+        "ratio": seconds["ersac"] / seconds["sac"],
+        "sac_sample_ms": sample_ms["sac"],
+        "ersac_sample_ms": sample_ms["ersac"],
+        "retrieval_ms_per_update": sample_ms["ersac"] - sample_ms["sac"],
+        "ersac_prefill_s": fill_seconds["ersac"],
+        "memory_mb": memory_bytes / 2**20,
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    }
+    return result
+
+
+def time_memory(memory: EpisodicMemory, obs: th.Tensor, act: th.Tensor, rng: np.random.Generator, batch: int) -> dict:
+    """Milliseconds of each retrieval operation on a filled memory."""
+    n = memory.capacity
+    slots = th.as_tensor(rng.integers(0, n, size=batch), device=memory.device)
+    episode, step = memory.slot_meta(slots)
+    queries = memory.keys("state")[slots]
+    rows = iter(range(10**9))
+
+    def overwrite_one_row() -> None:
+        i = next(rows) % n
+        memory.write(i, obs[i], act[i], th.zeros(1), th.tensor([False]))
+
+    operations = {
+        "brute_force_batch_ms": lambda: memory.nearest(queries, "state", 2, episode, step),
+        "cached_batch_ms": lambda: memory.slot_neighbors(slots, "state"),
+        "write_with_cache_update_ms": overwrite_one_row,
+        "act_query_ms": lambda: memory.nearest(queries[:1], "state", 2),
+    }
+    timings = {}
+    for name, operation in operations.items():
+        operation()
+        start = time.perf_counter()
+        for _ in range(20):
+            operation()
+        if memory.device.type == "cuda":
+            th.cuda.synchronize()
+        timings[name] = (time.perf_counter() - start) / 20 * 1e3
+    return timings
+
+
+def retrieval_benchmark(args: argparse.Namespace) -> dict:
+    """The memory alone, on random 11-d states and 3-d actions (Hopper's sizes), 10-d keys."""
+    rng = np.random.default_rng(args.seed)
+    results = {}
+    for n in args.sizes:
+        memory = EpisodicMemory(n, 1, 11, 3, 10, device=args.device, n_neighbors=2, cached_keys=("state", "state_action"))
+        obs = th.as_tensor(rng.normal(size=(n, 1, 11)), dtype=th.float32)
+        act = th.as_tensor(rng.uniform(-1, 1, size=(n, 1, 3)), dtype=th.float32)
+        start = time.perf_counter()
+        with memory.deferred_cache_updates(block_size=1024):
+            for i in range(n):
+                memory.write(i, obs[i], act[i], th.zeros(1), th.tensor([i % 1000 == 999]))
+        build = time.perf_counter() - start
+        results[n] = {**time_memory(memory, obs, act, rng, args.batch_size), "cache_build_s": build}
+    return {"device": args.device, "threads": th.get_num_threads(), "batch_size": args.batch_size, "sizes": results}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", default="Hopper-v5")
+    parser.add_argument("--buffer-size", type=int, default=100_000)
+    parser.add_argument("--fill", type=int, default=100_000, help="transitions stored before timing")
+    parser.add_argument("--steps", type=int, default=2000, help="timed env steps per algorithm")
+    parser.add_argument("--chunk", type=int, default=250, help="env steps per alternating chunk")
+    parser.add_argument("--batch-size", type=int, default=256)
+    parser.add_argument("--learning-starts", type=int, default=1000)
+    parser.add_argument("--eta", type=float, default=0.5)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--retrieval-only", action="store_true")
+    parser.add_argument("--sizes", type=int, nargs="+", default=[10_000, 100_000, 1_000_000])
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    args = parser.parse_args()
+    th.set_num_threads(args.threads)
+
+    result = retrieval_benchmark(args) if args.retrieval_only else train_benchmark(args)
+    if args.json:
+        print(json.dumps(result))
+        return
+    if args.retrieval_only:
+        for n, row in result["sizes"].items():
+            print(f"N={n:>8}: " + ", ".join(f"{k} {v:.3f}" for k, v in row.items()))
+        return
+    print(
+        f"{result['env']}, {result['stored_transitions']} stored transitions, device {result['device']}, "
+        f"{result['threads']} torch thread(s), {result['measured_env_steps']} timed steps each"
+    )
+    print(f"SAC   {result['sac_steps_per_s']:.1f} env steps/s   sample {result['sac_sample_ms']:.2f} ms")
+    print(f"ERSAC {result['ersac_steps_per_s']:.1f} env steps/s   sample {result['ersac_sample_ms']:.2f} ms")
+    print(f"ratio ERSAC/SAC time per env step: {result['ratio']:.3f}")
+    print(
+        f"retrieval per update: {result['retrieval_ms_per_update']:.2f} ms; memory {result['memory_mb']:.1f} MB; "
+        f"peak RSS {result['peak_rss_mb']:.0f} MB; ERSAC prefill {result['ersac_prefill_s']:.1f} s"
+    )
+
+
+if __name__ == "__main__":
+    main()
