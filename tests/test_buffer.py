@@ -190,3 +190,23 @@ def test_neighbor_cache_gives_the_same_batches_as_brute_force(filled):
         for name, fast, slow in zip(fast_batch._fields, fast_batch, brute_batch):
             if fast is not None:
                 assert th.equal(fast, slow), name
+
+
+def test_terminal_next_states_get_an_all_masked_block_and_truncated_ones_are_searched():
+    env = gym.make("Hopper-v5")
+    buffer = EpisodicReplayBuffer(3000, env.observation_space, env.action_space, device="cpu", eta=ETA, seed=0)
+    vec_env = make_vec_env("Hopper-v5", n_envs=1, seed=0)
+    obs = vec_env.reset()
+    for _ in range(600):  # random Hopper falls after a few dozen steps: many terminal transitions
+        action = np.array([vec_env.action_space.sample()])
+        next_obs, reward, done, infos = vec_env.step(action)
+        real_next = infos[0]["terminal_observation"][None] if done[0] else next_obs
+        buffer.add(obs, real_next, action, reward, done, infos)
+        obs = next_obs
+    np.random.seed(0)
+    samples = buffer.sample(512)
+    _, _, next_mask, next_weights = buffer.layout.unpack(samples.next_observations)
+    terminal = samples.dones.squeeze(1) == 1
+    assert terminal.any() and (~terminal).any()
+    assert not next_mask[terminal].any() and next_weights[terminal].sum() == 0
+    assert next_mask[~terminal][:, :, 0].all()  # every non-terminal next state has K neighbours
