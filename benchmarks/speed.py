@@ -76,7 +76,7 @@ def time_sampling(model, batch_size: int, repeats: int = 100) -> float:
 
 
 def train_benchmark(args: argparse.Namespace) -> dict:
-    data = random_transitions(args.env, args.fill, args.seed)
+    data = random_transitions(args.env, args.fill, args.seed) if args.fill else None
     shared = dict(
         learning_rate=1e-3,
         buffer_size=args.buffer_size,
@@ -88,10 +88,11 @@ def train_benchmark(args: argparse.Namespace) -> dict:
         seed=args.seed,
     )
     models = {"sac": SAC("MlpPolicy", args.env, **shared), "ersac": ERSAC("MlpPolicy", args.env, eta=args.eta, **shared)}
-    fill_seconds = {name: prefill(model, data) for name, model in models.items()}
-    for model in models.values():
-        model.learn(args.chunk, reset_num_timesteps=False)  # warm-up: env reset, first updates
-        model.learning_starts = 0
+    fill_seconds = {name: prefill(model, data) if data else 0.0 for name, model in models.items()}
+    if not args.from_scratch:
+        for model in models.values():
+            model.learn(args.chunk, reset_num_timesteps=False)  # warm-up: env reset, first updates
+            model.learning_starts = 0
     seconds = {name: 0.0 for name in models}
     for _ in range(max(1, args.steps // args.chunk)):
         for name, model in models.items():
@@ -186,6 +187,11 @@ def main() -> None:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--from-scratch",
+        action="store_true",
+        help="no warm-up and learning_starts kept: the timed steps are a whole short training run (use with --fill 0)",
+    )
     parser.add_argument("--retrieval-only", action="store_true")
     parser.add_argument("--sizes", type=int, nargs="+", default=[10_000, 100_000, 1_000_000])
     parser.add_argument("--json", action="store_true", help="print one JSON object")
