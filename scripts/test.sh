@@ -3,7 +3,7 @@
 set -uo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh || exit 1
-.venv/bin/ruff check sb3_ersac tests examples benchmarks || exit 1
+.venv/bin/ruff check sb3_ersac tests examples benchmarks setup.py _sb3_ersac_zoo_hook.py || exit 1
 .venv/bin/python -m pytest "$@"
 rc=$?
 if [ "$rc" -eq 5 ]; then

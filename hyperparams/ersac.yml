@@ -1,0 +1,48 @@
+# ERSAC for rl-zoo3: the default config of `python -m rl_zoo3.train --algo ersac --env <task>`
+# (a --conf-file of your own always wins). Shared settings: the paper's Table 2, identical in
+# sac.yml, td3.yml and ddpg.yml (Adam is SB3's optimizer for all four).
+# `default` is the shared block and rl-zoo3's fallback for tasks not listed here.
+default: &shared
+  n_timesteps: !!float 1e5
+  policy: 'MlpPolicy'
+  learning_rate: !!float 1e-3
+  batch_size: 256
+  buffer_size: 100000
+  learning_starts: 1000
+  gamma: 0.99
+  tau: 0.005
+  train_freq: 1
+  gradient_steps: 1
+  ent_coef: 'auto_0.1'
+  policy_kwargs: "dict(net_arch=[256, 256], activation_fn=nn.ReLU)"
+  # episodic memory: K neighbours, key size, trajectory length d, past-reward weight eta
+  n_neighbors: 2
+  key_dim: 10
+  trajectory_length: 2
+  eta: 0.5
+
+Hopper-v5:
+  <<: *shared
+  eta: 0.25
+
+HalfCheetah-v5:
+  <<: *shared
+
+Walker2d-v5:
+  <<: *shared
+
+InvertedPendulum-v5:
+  <<: *shared
+  n_timesteps: 20000
+
+Pusher-v5:
+  <<: *shared
+
+LunarLanderContinuous-v3:
+  <<: *shared
+  eta: 1.0
+
+# The quick task: a few minutes on one CPU core.
+Pendulum-v1:
+  <<: *shared
+  n_timesteps: 20000

@@ -1,0 +1,158 @@
+"""rl-zoo3 integration: ``python -m rl_zoo3.train --algo ersac`` (and ``emac``) after ``pip install sb3-ersac``.
+
+rl-zoo3 has no plugin mechanism: ``--algo`` is checked against the dict ``rl_zoo3.utils.ALGOS``, the
+default config is ``rl_zoo3/hyperparams/<algo>.yml`` and ``-optimize`` looks its sampler up in
+``rl_zoo3.hyperparams_opt.HYPERPARAMS_SAMPLER``. The start-up hook ``_sb3_ersac_zoo_hook`` (installed
+with a ``.pth`` file) calls the three ``on_rl_zoo3_*`` functions below right after rl-zoo3 imports the
+matching module; :func:`register` does the same explicitly (``python -m sb3_ersac.train``).
+
+What changes in rl-zoo3, and only for sb3-ersac's algorithms:
+
+- ``ALGOS["ersac"]`` (and ``ALGOS["emac"]`` once :mod:`sb3_ersac.emac` exists);
+- their optuna samplers and converters (:mod:`sb3_ersac.zoo.hyperparams_opt`);
+- ``ExperimentManager``: with no ``--conf-file`` their config is sb3-ersac's packaged
+  ``hyperparams/<algo>.yml``; with ``-optimize`` (or ``--trial-id``) and no ``--storage`` the study lives
+  in a local SQLite file, ``<log-folder>/<algo>/optuna.db``, named ``<algo>_<env>`` unless
+  ``--study-name`` is given.
+
+A ``--conf-file``, ``--storage`` or ``--study-name`` given by the user always wins; stock algorithms
+(``sac``, ``td3``, ...) behave exactly as without sb3-ersac.
+
+This module imports nothing heavy at import time: rl-zoo3 calls into it while it is itself importing.
+"""
+
+from __future__ import annotations
+
+import functools
+import importlib
+import importlib.util
+import inspect
+import warnings
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+__all__ = [
+    "ZOO_ALGOS",
+    "algorithms",
+    "default_storage",
+    "hyperparams_dir",
+    "hyperparams_path",
+    "on_rl_zoo3_exp_manager",
+    "on_rl_zoo3_hyperparams_opt",
+    "on_rl_zoo3_utils",
+    "register",
+]
+
+# Every algorithm sb3-ersac may provide, with the module and class that implement it.
+ZOO_ALGOS: dict[str, tuple[str, str]] = {
+    "ersac": ("sb3_ersac.ersac", "ERSAC"),
+    "emac": ("sb3_ersac.emac", "EMAC"),
+}
+
+_PATCHED = "_sb3_ersac_patched"
+
+
+def hyperparams_dir() -> Path:
+    """Folder of the packaged YAML configs (``ersac.yml``, ``sac.yml``, ``td3.yml``, ``ddpg.yml``, ...).
+
+    Inside an installed wheel: ``sb3_ersac/hyperparams/``. In a source checkout (editable install):
+    the repository's top-level ``hyperparams/``, the single source of both.
+    """
+    package = Path(__file__).resolve().parent.parent
+    for candidate in (package / "hyperparams", package.parent / "hyperparams"):
+        if (candidate / "ersac.yml").is_file():
+            return candidate
+    raise FileNotFoundError(f"sb3-ersac's hyperparams folder is missing (looked in {package} and {package.parent}).")
+
+
+def hyperparams_path(algo: str) -> Path:
+    """Packaged rl-zoo3 config of ``algo`` (``"ersac"``, ``"sac"``, ``"td3"``, ``"ddpg"``, ``"emac"``)."""
+    return hyperparams_dir() / f"{algo.lower()}.yml"
+
+
+def algorithms() -> dict[str, type]:
+    """The algorithms importable now: ``{"ersac": ERSAC}``, plus ``"emac"`` once :mod:`sb3_ersac.emac` exists."""
+    found = {}
+    for name, (module_name, class_name) in ZOO_ALGOS.items():
+        try:
+            if importlib.util.find_spec(module_name) is None:
+                continue
+        except ModuleNotFoundError:
+            continue
+        try:
+            found[name] = getattr(importlib.import_module(module_name), class_name)
+        except Exception as error:  # one broken algorithm must not hide the others
+            warnings.warn(
+                f"sb3-ersac: {module_name}.{class_name} is not usable ({error!r}); --algo {name} is unavailable.",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+    return found
+
+
+def default_storage(log_folder: str, algo: str) -> str:
+    """The local SQLite storage of ``-optimize`` when no ``--storage`` is given (the folder is created)."""
+    folder = Path(log_folder, algo).resolve()
+    folder.mkdir(parents=True, exist_ok=True)
+    return f"sqlite:///{folder / 'optuna.db'}"
+
+
+# --------------------------------------------------------------------------- hooks, one per rl-zoo3 module
+def on_rl_zoo3_utils(module: ModuleType) -> None:
+    """Add sb3-ersac's algorithms to ``rl_zoo3.utils.ALGOS`` (the dict ``--algo`` is checked against)."""
+    for name, algorithm in algorithms().items():
+        module.ALGOS.setdefault(name, algorithm)
+
+
+def on_rl_zoo3_hyperparams_opt(module: ModuleType) -> None:
+    """Register the optuna samplers (``-optimize``) and converters (``--trial-id``)."""
+    from sb3_ersac.zoo.hyperparams_opt import CONVERTERS, samplers
+
+    for name, sampler in samplers(algorithms()).items():
+        module.HYPERPARAMS_SAMPLER.setdefault(name, sampler)
+        module.HYPERPARAMS_CONVERTER.setdefault(name, CONVERTERS[name])
+
+
+def on_rl_zoo3_exp_manager(module: ModuleType) -> None:
+    """Default config (packaged YAML) and default optuna storage (local SQLite) for sb3-ersac's algorithms."""
+    manager = module.ExperimentManager
+    original = manager.__init__
+    if getattr(original, _PATCHED, False):
+        return
+    signature = inspect.signature(original)
+
+    @functools.wraps(original)
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        bound = signature.bind(self, *args, **kwargs)
+        arguments = bound.arguments
+        algo = arguments.get("algo")
+        if algo in ZOO_ALGOS:
+            if arguments.get("config") is None:
+                arguments["config"] = str(hyperparams_path(algo))
+            # -optimize, or training with the parameters of a trial (--trial-id) of the default study
+            if arguments.get("optimize_hyperparameters", False) or arguments.get("trial_id") is not None:
+                env_id = str(arguments.get("env_id"))
+                if arguments.get("storage") is None:
+                    arguments["storage"] = default_storage(arguments.get("log_folder") or "logs", algo)
+                if arguments.get("study_name") is None:
+                    arguments["study_name"] = f"{algo}_{env_id}"
+        original(*bound.args, **bound.kwargs)
+
+    setattr(__init__, _PATCHED, True)
+    manager.__init__ = __init__
+
+
+def register() -> dict[str, type]:
+    """Register sb3-ersac's algorithms with rl-zoo3 explicitly (idempotent); returns them.
+
+    Needed only where the start-up hook is not active (``SB3_ERSAC_NO_ZOO_HOOK=1``, or sb3-ersac used from
+    a source tree without ``pip install``); ``python -m sb3_ersac.train`` / ``.enjoy`` call it.
+    """
+    for name, hook in (
+        ("rl_zoo3.utils", on_rl_zoo3_utils),
+        ("rl_zoo3.hyperparams_opt", on_rl_zoo3_hyperparams_opt),
+        ("rl_zoo3.exp_manager", on_rl_zoo3_exp_manager),
+    ):
+        hook(importlib.import_module(name))
+    return algorithms()

@@ -1,0 +1,317 @@
+"""rl-zoo3 integration: the literal rl-zoo3 commands in subprocesses, the packaged configs, tuning, aggregation.
+
+The subprocess tests need sb3-ersac installed (``pip install -e .`` or ``pip install .``): that is what
+puts ``sb3_ersac_zoo.pth`` into site-packages and registers ``ersac`` with rl-zoo3.
+"""
+
+import argparse
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+pytest.importorskip("rl_zoo3")
+optuna = pytest.importorskip("optuna")
+
+from sb3_ersac import ERSAC  # noqa: E402
+from sb3_ersac.zoo import hyperparams_dir, hyperparams_path, register  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+CHILD_ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+CHILD_ENV.pop("SB3_ERSAC_NO_ZOO_HOOK", None)
+NO_HOOK_ENV = {**CHILD_ENV, "SB3_ERSAC_NO_ZOO_HOOK": "1"}
+THREADS = ["--num-threads", "1"]
+TASKS = [
+    "Hopper-v5",
+    "HalfCheetah-v5",
+    "Walker2d-v5",
+    "InvertedPendulum-v5",
+    "Pusher-v5",
+    "LunarLanderContinuous-v3",
+    "Pendulum-v1",
+]
+COMPARED = ["ersac", "sac", "td3", "ddpg"]
+
+
+def python(args, cwd, env=None, check=True, timeout=600):
+    """Run ``python ARGS`` like a user would, in ``cwd``; fail with its output if it fails."""
+    result = subprocess.run(
+        [sys.executable, *map(str, args)], cwd=cwd, env=env or CHILD_ENV, capture_output=True, text=True, timeout=timeout
+    )
+    if check and result.returncode != 0:
+        pytest.fail(
+            f"python {' '.join(map(str, args))} exited {result.returncode}\n{result.stdout[-4000:]}\n{result.stderr[-4000:]}"
+        )
+    return result
+
+
+@pytest.fixture(scope="module")
+def installed():
+    """The subprocess tests run rl-zoo3 as a user would: they need sb3-ersac's .pth in site-packages."""
+    site_packages = [Path(path) for path in sys.path if path.endswith("site-packages")]
+    if not any((path / "sb3_ersac_zoo.pth").is_file() for path in site_packages):
+        pytest.fail("sb3_ersac_zoo.pth is not installed in this environment: run `pip install -e .` (scripts/setup.sh)")
+
+
+@pytest.fixture(scope="module")
+def trained(installed, tmp_path_factory):
+    """The literal ``python -m rl_zoo3.train --algo ersac --env Pendulum-v1 -n 600`` (100 updates after learning_starts)."""
+    cwd = tmp_path_factory.mktemp("zoo_train")
+    result = python(
+        ["-m", "rl_zoo3.train", "--algo", "ersac", "--env", "Pendulum-v1", "-n", "600", "--seed", "0", *THREADS]
+        + ["-params", "learning_starts:500"],
+        cwd,
+    )
+    return cwd, result
+
+
+# --------------------------------------------------------------------------- start-up and registration
+def test_startup_imports_only_the_tiny_hook(installed):
+    probe = "import json, sys; print(json.dumps(sorted(sys.modules)))"
+    result = python(["-X", "importtime", "-c", probe], ROOT)
+    modules = set(json.loads(result.stdout))
+    assert "_sb3_ersac_zoo_hook" in modules
+    heavy = {name for name in modules if name.split(".")[0] in {"torch", "numpy", "sb3_ersac", "rl_zoo3", "optuna", "yaml"}}
+    assert heavy == set()
+    assert "_sb3_ersac_zoo_hook" in result.stderr  # listed by -X importtime
+
+
+REGISTRY_PROBE = """
+import json, sys
+import rl_zoo3.exp_manager as em, rl_zoo3.hyperparams_opt as ho, rl_zoo3.utils as ut
+print(json.dumps({
+    "algos": {name: cls.__module__ + "." + cls.__name__ for name, cls in ut.ALGOS.items()},
+    "samplers": {name: fn.__module__ for name, fn in ho.HYPERPARAMS_SAMPLER.items()},
+    "converters": {name: fn.__module__ for name, fn in ho.HYPERPARAMS_CONVERTER.items()},
+    "patched": getattr(em.ExperimentManager.__init__, "_sb3_ersac_patched", False),
+    "same_dict": ut.ALGOS is __import__("rl_zoo3").ALGOS,
+}))
+"""
+
+
+def test_importing_rl_zoo3_registers_ersac_and_leaves_stock_algorithms_alone(installed, tmp_path):
+    hooked = json.loads(python(["-c", REGISTRY_PROBE], tmp_path).stdout)
+    stock = json.loads(python(["-c", REGISTRY_PROBE], tmp_path, env=NO_HOOK_ENV).stdout)
+    assert hooked["algos"]["ersac"] == "sb3_ersac.ersac.ersac.ERSAC"
+    assert hooked["samplers"]["ersac"] == hooked["converters"]["ersac"] == "sb3_ersac.zoo.hyperparams_opt"
+    assert hooked["patched"] and hooked["same_dict"]
+    ours = {"ersac", "emac"}
+    assert "ersac" not in stock["algos"] and not stock["patched"]
+    for key in ("algos", "samplers", "converters"):
+        assert {k: v for k, v in hooked[key].items() if k not in ours} == stock[key]
+    assert set(hooked["algos"]) - set(stock["algos"]) <= ours
+    if importlib.util.find_spec("sb3_ersac.emac") is not None:
+        assert hooked["algos"]["emac"] == "sb3_ersac.emac.emac.EMAC"
+        assert hooked["samplers"]["emac"] == hooked["converters"]["emac"] == "sb3_ersac.zoo.hyperparams_opt"
+
+
+def test_experiment_manager_defaults_only_for_our_algorithms(tmp_path):
+    from rl_zoo3.exp_manager import ExperimentManager
+
+    register()
+    rl_zoo3_dir = Path(sys.modules["rl_zoo3"].__file__).parent
+    args = argparse.Namespace()
+
+    def manager(algo, **kwargs):
+        return ExperimentManager(args, algo, "Pendulum-v1", str(tmp_path / "logs"), **kwargs)
+
+    assert manager("ersac").config == str(hyperparams_path("ersac"))
+    assert manager("ersac", config="mine.yml").config == "mine.yml"  # the user's --conf-file wins
+    assert manager("sac").config == str(rl_zoo3_dir / "hyperparams" / "sac.yml")  # stock default untouched
+    tuned = manager("ersac", optimize_hyperparameters=True)
+    assert tuned.storage == f"sqlite:///{(tmp_path / 'logs' / 'ersac' / 'optuna.db').resolve()}"
+    assert tuned.study_name == "ersac_Pendulum-v1"
+    mine = manager("ersac", optimize_hyperparameters=True, storage="postgresql://host/db", study_name="s")
+    assert (mine.storage, mine.study_name) == ("postgresql://host/db", "s")
+    assert manager("ersac", trial_id=3).storage == tuned.storage  # --trial-id reads the same default study
+    stock = manager("sac", optimize_hyperparameters=True)
+    assert (stock.storage, stock.study_name) == (None, None)
+
+
+# --------------------------------------------------------------------------- the literal commands
+def test_train_writes_a_reloadable_model_with_its_memory(trained):
+    cwd, result = trained
+    assert f"Loading hyperparameters from: {hyperparams_path('ersac')}" in result.stdout
+    run = cwd / "logs" / "ersac" / "Pendulum-v1_1"
+    config = dict(yaml.load((run / "Pendulum-v1" / "config.yml").read_text(), Loader=yaml.UnsafeLoader))
+    assert (config["eta"], config["n_neighbors"], config["key_dim"], config["trajectory_length"]) == (0.5, 2, 10, 2)
+    model = ERSAC.load(run / "Pendulum-v1.zip", device="cpu")
+    assert model.num_timesteps == 600 and model.replay_buffer.memory.n_slots == 600
+    assert model.buffer_size == 100_000 and model.eta == 0.5
+    action, _ = model.predict(np.zeros(3, dtype=np.float32), deterministic=True)
+    assert action.shape == (1,)
+
+
+def test_enjoy_acts_with_the_saved_memory(trained):
+    cwd, _ = trained
+    result = python(["-m", "rl_zoo3.enjoy", "--algo", "ersac", "--env", "Pendulum-v1", "-f", "logs", "--no-render"]
+                    + ["-n", "200", *THREADS], cwd)  # fmt: skip
+    assert "Mean reward:" in result.stdout
+    assert "episodic memory is empty" not in result.stdout + result.stderr
+    # What enjoy.py does for a non-listed algorithm: ALGOS[algo].load(path, custom_objects, device, seed), no buffer_size=1.
+    from rl_zoo3 import ALGOS
+
+    register()
+    custom_objects = {"learning_rate": 0.0, "lr_schedule": lambda _: 0.0, "clip_range": lambda _: 0.0}
+    model = ALGOS["ersac"].load(cwd / "logs/ersac/Pendulum-v1_1/Pendulum-v1.zip", custom_objects=custom_objects, seed=0)
+    assert model.replay_buffer.memory.n_slots == 600
+
+
+def test_explicit_entry_points_without_the_hook_and_own_conf_file_wins(trained, tmp_path):
+    cwd, _ = trained
+    assert "invalid choice: 'ersac'" in python(["-m", "rl_zoo3.train", "--algo", "ersac"], tmp_path, NO_HOOK_ENV, False).stderr
+    result = python(["-m", "sb3_ersac.enjoy", "--algo", "ersac", "--env", "Pendulum-v1", "-f", "logs", "--no-render"]
+                    + ["-n", "200", *THREADS], cwd, NO_HOOK_ENV)  # fmt: skip
+    assert "Mean reward:" in result.stdout
+    mine = tmp_path / "mine.yml"
+    mine.write_text("Pendulum-v1:\n  n_timesteps: 200\n  policy: 'MlpPolicy'\n  eta: 0.125\n  buffer_size: 500\n")
+    python(
+        ["-m", "sb3_ersac.train", "--algo", "ersac", "--env", "Pendulum-v1", "--conf-file", mine, *THREADS],
+        tmp_path,
+        NO_HOOK_ENV,
+    )
+    model = ERSAC.load(tmp_path / "logs/ersac/Pendulum-v1_1/Pendulum-v1.zip", device="cpu")
+    assert (model.eta, model.buffer_size, model.num_timesteps) == (0.125, 500, 200)
+
+
+def test_stock_sac_still_uses_rl_zoo3_defaults(installed, tmp_path):
+    result = python(["-m", "rl_zoo3.train", "--algo", "sac", "--env", "Pendulum-v1", "-n", "150", *THREADS], tmp_path)
+    rl_zoo3_yml = Path(sys.modules["rl_zoo3"].__file__).parent / "hyperparams" / "sac.yml"
+    assert f"Loading hyperparameters from: {rl_zoo3_yml}" in result.stdout
+    saved = yaml.load((tmp_path / "logs/sac/Pendulum-v1_1/Pendulum-v1/config.yml").read_text(), Loader=yaml.UnsafeLoader)
+    assert dict(saved) == yaml.safe_load(rl_zoo3_yml.read_text())["Pendulum-v1"]
+
+
+# --------------------------------------------------------------------------- tuning
+# One 200-step episode per trial, 10 updates, one evaluation episode.
+OPTIMIZE = ["-m", "rl_zoo3.train", "--algo", "ersac", "--env", "Pendulum-v1", "-optimize", "-n", "200", "--eval-episodes", "1"]
+OPTIMIZE += ["--no-optim-plots", "--n-startup-trials", "5", "-params", "learning_starts:190", *THREADS]
+
+
+def test_optimize_two_trials_in_the_default_sqlite_study(installed, tmp_path):
+    python([*OPTIMIZE, "--n-trials", "2", "--seed", "0"], tmp_path)
+    storage = f"sqlite:///{tmp_path / 'logs' / 'ersac' / 'optuna.db'}"
+    trials = optuna.load_study(study_name="ersac_Pendulum-v1", storage=storage).trials
+    assert len(trials) == 2 and all(trial.state.is_finished() for trial in trials)
+    for trial in trials:
+        assert {"eta", "n_neighbors", "trajectory_length", "key_dim", "learning_rate", "batch_size_pow"} <= set(trial.params)
+
+
+def test_two_workers_share_one_sqlite_study(installed, tmp_path):
+    storage = f"sqlite:///{tmp_path / 'shared.db'}"
+    # Create the study first (as `optuna create-study` would): two workers creating the schema at once can race.
+    optuna.create_study(storage=storage, study_name="shared", direction="maximize")
+    workers = [
+        subprocess.Popen(
+            [sys.executable, *OPTIMIZE, "--n-trials", "1", "--storage", storage, "--study-name", "shared", "--seed", str(seed)]
+            + ["-f", f"logs_{seed}"],
+            cwd=tmp_path,
+            env=CHILD_ENV,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        for seed in (1, 2)  # distinct seeds: with the same seed, TPE would propose the same first trial twice
+    ]
+    outputs = [worker.communicate(timeout=600)[0] for worker in workers]
+    assert [worker.returncode for worker in workers] == [0, 0], "\n".join(output[-3000:] for output in outputs)
+    trials = optuna.load_study(study_name="shared", storage=storage).trials
+    assert sorted(trial.number for trial in trials) == [0, 1]
+    assert all(trial.state.is_finished() for trial in trials)
+
+
+# --------------------------------------------------------------------------- packaged configs
+def packaged_configs():
+    return sorted(path.stem for path in hyperparams_dir().glob("*.yml"))
+
+
+def test_packaged_configs_share_the_paper_settings():
+    assert {"ersac", "sac", "td3", "ddpg"} <= set(packaged_configs())
+    configs = {algo: yaml.safe_load(hyperparams_path(algo).read_text()) for algo in COMPARED}
+    shared = ["n_timesteps", "policy", "batch_size", "buffer_size", "learning_starts", "gamma", "tau", "train_freq"]
+    shared += ["gradient_steps", "policy_kwargs"]
+    for algo, config in configs.items():
+        assert set(config) == {"default", *TASKS}, algo
+        for task in TASKS:
+            entry = config[task]
+            reference = configs["ersac"][task]
+            assert {key: entry[key] for key in shared} == {key: reference[key] for key in shared}, (algo, task)
+            assert entry["learning_rate"] == (3e-4 if algo == "td3" else 1e-3)
+            assert entry["batch_size"] == 256 and entry["buffer_size"] == 100_000 and entry["learning_starts"] == 1000
+            assert entry["policy_kwargs"] == "dict(net_arch=[256, 256], activation_fn=nn.ReLU)"
+            assert entry["n_timesteps"] == (20_000 if task in ("InvertedPendulum-v5", "Pendulum-v1") else 100_000)
+            if algo in ("ersac", "sac"):
+                assert entry["ent_coef"] == "auto_0.1"
+    eta = {"Hopper-v5": 0.25, "LunarLanderContinuous-v3": 1.0}
+    for task in TASKS:
+        entry = configs["ersac"][task]
+        assert (entry["n_neighbors"], entry["key_dim"], entry["trajectory_length"]) == (2, 10, 2)
+        assert entry["eta"] == eta.get(task, 0.5), task
+
+
+def config_tasks():
+    for algo in packaged_configs():
+        for task in yaml.safe_load(hyperparams_path(algo).read_text()):
+            if task != "default":
+                yield algo, task
+
+
+@pytest.mark.parametrize("algo,task", list(config_tasks()))
+def test_every_packaged_config_builds_and_trains_on_its_tasks(algo, task, tmp_path):
+    from rl_zoo3.exp_manager import ExperimentManager
+    from rl_zoo3.utils import ALGOS
+
+    algorithms = register()
+    if algo in ("ersac", "emac") and algo not in algorithms:
+        pytest.skip(f"{algo} is not importable yet")
+    manager = ExperimentManager(
+        argparse.Namespace(),
+        algo,
+        task,
+        str(tmp_path / "logs"),
+        n_timesteps=12,
+        eval_freq=-1,
+        hyperparams={"learning_starts": 8, "batch_size": 4},  # a few updates through the config's other settings
+        config=str(hyperparams_path(algo)),
+        seed=0,
+        log_interval=-1,  # train.py's default (the constructor's 0 would mean "log every 0 episodes")
+        verbose=0,
+        device="cpu",
+    )
+    model, saved = manager.setup_experiment()
+    assert type(model) is ALGOS[algo]
+    manager.learn(model)
+    assert model.num_timesteps == 12 and model._n_updates > 0
+    if algo == "ersac":
+        assert model.eta == saved["eta"] and model.replay_buffer.memory.n_slots == 12
+
+
+# --------------------------------------------------------------------------- comparison table
+def test_comparison_script_aggregates_a_tiny_real_run(installed, tmp_path):
+    script = ROOT / "examples" / "paper_comparison.py"
+    args = [script, "--envs", "Pendulum-v1", "--algos", "ersac", "sac", "--seeds", "0", "1", "-n", "200"]
+    args += ["--eval-freq", "100", "--eval-episodes", "2", "--jobs", "2", "-f", "logs/paper", "--plot", "--quiet"]
+    result = python(args, tmp_path)
+    lines = [line for line in result.stdout.splitlines() if line.startswith("|")]
+    assert [cell.strip() for cell in lines[0].split("|")[1:-1]] == ["Task", "ERSAC", "SAC"]
+    row = lines[2].split("|")[1:-1]
+    assert row[0].strip() == "Pendulum-v1"
+    for algo, cell in zip(["ersac", "sac"], row[1:]):
+        best = []
+        for evaluations in sorted((tmp_path / "logs/paper" / algo).glob("Pendulum-v1_*/evaluations.npz")):
+            data = np.load(evaluations)
+            assert data["timesteps"].tolist() == [100, 200] and data["results"].shape == (2, 2)
+            best.append(data["results"].mean(axis=1).max())
+        assert len(best) == 2
+        assert cell.strip() == f"{np.mean(best):.1f} ± {np.std(best):.1f} (2)"
+    assert (tmp_path / "logs/paper/table.md").read_text().strip() == "\n".join(lines)
+    assert (tmp_path / "logs/paper/Pendulum-v1.png").stat().st_size > 1000
+    # Rerunning only aggregates: every seed already has results.
+    rerun = python(args, tmp_path)
+    assert "rl_zoo3.train" not in rerun.stdout and "\n".join(lines) in rerun.stdout
