@@ -9,6 +9,7 @@ import time
 import gymnasium as gym
 import torch as th
 from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.monitor import Monitor
 
 from sb3_ersac import ERSAC
 
@@ -28,7 +29,7 @@ def main() -> None:
     start = time.perf_counter()
     model.learn(args.steps, progress_bar=True)
     minutes = (time.perf_counter() - start) / 60
-    mean, std = evaluate_policy(model, gym.make(args.env), n_eval_episodes=args.eval_episodes, deterministic=True)
+    mean, std = evaluate_policy(model, Monitor(gym.make(args.env)), n_eval_episodes=args.eval_episodes, deterministic=True)
     print(f"ERSAC on {args.env}: {args.steps} steps, seed {args.seed}, {minutes:.1f} min")
     print(f"evaluation reward over {args.eval_episodes} episodes: {mean:.1f} +/- {std:.1f}")
     if args.save:

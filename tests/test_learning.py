@@ -3,6 +3,7 @@
 import gymnasium as gym
 import pytest
 from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.monitor import Monitor
 
 from sb3_ersac import ERSAC
 
@@ -17,5 +18,5 @@ def test_ersac_learns_pendulum_within_8000_steps():
     """
     model = ERSAC("MlpPolicy", "Pendulum-v1", seed=0)
     model.learn(8000)
-    mean_reward, _ = evaluate_policy(model, gym.make("Pendulum-v1"), n_eval_episodes=10, deterministic=True)
+    mean_reward, _ = evaluate_policy(model, Monitor(gym.make("Pendulum-v1")), n_eval_episodes=10, deterministic=True)
     assert mean_reward >= -400, mean_reward
