@@ -13,8 +13,8 @@ def test_ersac_learns_pendulum_within_8000_steps():
     """ERSAC, seed 0, paper settings (lr 1e-3, learning_starts 1000, ent_coef auto_0.1, batch 256),
     reaches a mean evaluation reward of at least -400 on Pendulum-v1 within 8 000 steps.
 
-    Measured on the 2-core development machine (one torch thread): see docs/results-core.md for the
-    reward and the runtime of this exact run. Stock SAC with the same settings reaches about -150.
+    Measured on the 2-core development machine (one torch thread, machine shared with other jobs):
+    -125.0 +/- 53.9, and this test took 232 s (docs/results-core.md). Stock SAC reaches about -150.
     """
     model = ERSAC("MlpPolicy", "Pendulum-v1", seed=0)
     model.learn(8000)
