@@ -341,5 +341,8 @@ class ERSAC(SAC):
             raise ValueError(
                 f"{path} holds a {type(self.replay_buffer).__name__}, not an EpisodicReplayBuffer saved by ERSAC."
             )
+        memory = self.replay_buffer.memory
+        if memory.device != self.device:  # SB3 moves the buffer's device; the memory follows
+            self.replay_buffer.memory = EpisodicMemory.from_state_dict(memory.state_dict(), self.device)
         # The next transitions start new episodes in the memory.
         self.replay_buffer.memory.start_new_episodes()
