@@ -10,6 +10,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
+from refused_spaces import DictObservation, ImageObservation
 from stable_baselines3 import DDPG
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
@@ -383,24 +384,6 @@ def test_replay_buffer_round_trip_keeps_the_memory_and_training_resumes(trained,
 
 
 # --------------------------------------------------------------------------- bad input
-class ImageObservation(gym.ObservationWrapper):
-    def __init__(self, env):
-        super().__init__(env)
-        self.observation_space = gym.spaces.Box(0, 255, (3, 1, 1), np.uint8)
-
-    def observation(self, obs):
-        return np.zeros((3, 1, 1), np.uint8)
-
-
-class DictObservation(gym.ObservationWrapper):
-    def __init__(self, env):
-        super().__init__(env)
-        self.observation_space = gym.spaces.Dict({"state": env.observation_space})
-
-    def observation(self, obs):
-        return {"state": obs}
-
-
 @pytest.mark.parametrize(
     "kwargs,env,message",
     [

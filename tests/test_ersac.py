@@ -6,6 +6,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
+from refused_spaces import DictObservation, ImageObservation
 from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.env_util import make_vec_env
@@ -107,24 +108,6 @@ def test_memory_and_networks_run_on_cuda():
     model.learn(200)
     assert model.replay_buffer.memory.state_keys.device.type == "cuda"
     assert model.replay_buffer.sample(8).observations.device.type == "cuda"
-
-
-class ImageObservation(gym.ObservationWrapper):
-    def __init__(self, env):
-        super().__init__(env)
-        self.observation_space = gym.spaces.Box(0, 255, (3, 1, 1), np.uint8)
-
-    def observation(self, obs):
-        return np.zeros((3, 1, 1), np.uint8)
-
-
-class DictObservation(gym.ObservationWrapper):
-    def __init__(self, env):
-        super().__init__(env)
-        self.observation_space = gym.spaces.Dict({"state": env.observation_space})
-
-    def observation(self, obs):
-        return {"state": obs}
 
 
 @pytest.mark.parametrize(

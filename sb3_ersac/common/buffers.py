@@ -40,7 +40,38 @@ def check_positive_int(name: str, value: Any) -> None:
         raise ValueError(f"{name} must be an integer of at least 1; got {value!r}.")
 
 
-class EpisodicReplayBuffer(ReplayBuffer):
+class MemoryReplayBuffer(ReplayBuffer):
+    """An SB3 ``ReplayBuffer`` that also writes each added transition to ``self.memory``, an
+    :class:`EpisodicMemory` with the same rows and env columns (set by the subclass).
+
+    The memory gets the arrays as stored (raw, unnormalised): keys and returns never see
+    ``VecNormalize``.
+    """
+
+    memory: EpisodicMemory
+
+    def add(
+        self,
+        obs: np.ndarray,
+        next_obs: np.ndarray,
+        action: np.ndarray,
+        reward: np.ndarray,
+        done: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
+        row = self.pos
+        super().add(obs, next_obs, action, reward, done, infos)
+        n = self.n_envs
+        self.memory.write(
+            row,
+            th.as_tensor(self.observations[row].reshape(n, -1)),
+            th.as_tensor(self.actions[row].reshape(n, -1)),
+            th.as_tensor(self.rewards[row]),
+            th.as_tensor(np.asarray(done, dtype=bool).reshape(n)),
+        )
+
+
+class EpisodicReplayBuffer(MemoryReplayBuffer):
     """Replay buffer whose samples come with ERSAC's expanded state and reward.
 
     On ``add`` every transition is also written to an :class:`EpisodicMemory` (keys and episode
@@ -142,27 +173,6 @@ class EpisodicReplayBuffer(ReplayBuffer):
         self.layout = PastBlockLayout(obs_dim, self.action_dim, self.n_neighbors, self.trajectory_length)
         self._stats: dict[str, float] = {}
         self._n_stats = 0
-
-    # ------------------------------------------------------------------ writing
-    def add(
-        self,
-        obs: np.ndarray,
-        next_obs: np.ndarray,
-        action: np.ndarray,
-        reward: np.ndarray,
-        done: np.ndarray,
-        infos: list[dict[str, Any]],
-    ) -> None:
-        row = self.pos
-        super().add(obs, next_obs, action, reward, done, infos)
-        n = self.n_envs
-        self.memory.write(
-            row,
-            th.as_tensor(self.observations[row].reshape(n, -1)),
-            th.as_tensor(self.actions[row].reshape(n, -1)),
-            th.as_tensor(self.rewards[row]),
-            th.as_tensor(np.asarray(done, dtype=bool).reshape(n)),
-        )
 
     # ---------------------------------------------------------------- sampling
     def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None) -> ReplayBufferSamples:

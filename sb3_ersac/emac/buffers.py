@@ -8,10 +8,9 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.vec_env import VecNormalize
 
-from sb3_ersac.common.buffers import check_box_spaces, check_positive_int
+from sb3_ersac.common.buffers import MemoryReplayBuffer, check_box_spaces, check_positive_int
 from sb3_ersac.common.memory import EpisodicMemory, Neighbors, neighbor_weights
 
 # Added to the shifted returns before the power, so the lowest-return slot keeps a small chance.
@@ -53,7 +52,7 @@ def is_valid_temperature(value: Any) -> bool:
     return number and 0 < value < math.inf
 
 
-class EMACReplayBuffer(ReplayBuffer):
+class EMACReplayBuffer(MemoryReplayBuffer):
     """Replay buffer that is also EMAC's episodic memory (Kuznetsov & Filchenkov, IJCAI 2021).
 
     On ``add`` each transition is written to an :class:`~sb3_ersac.common.memory.EpisodicMemory`
@@ -145,28 +144,6 @@ class EMACReplayBuffer(ReplayBuffer):
         )
         self._cdf: np.ndarray | None = None
         self._cdf_version: tuple | None = None
-
-    # ------------------------------------------------------------------ writing
-    def add(
-        self,
-        obs: np.ndarray,
-        next_obs: np.ndarray,
-        action: np.ndarray,
-        reward: np.ndarray,
-        done: np.ndarray,
-        infos: list[dict[str, Any]],
-    ) -> None:
-        row = self.pos
-        super().add(obs, next_obs, action, reward, done, infos)
-        n = self.n_envs
-        # The stored (raw, unnormalised) arrays: keys and returns never see VecNormalize.
-        self.memory.write(
-            row,
-            th.as_tensor(self.observations[row].reshape(n, -1)),
-            th.as_tensor(self.actions[row].reshape(n, -1)),
-            th.as_tensor(self.rewards[row]),
-            th.as_tensor(np.asarray(done, dtype=bool).reshape(n)),
-        )
 
     # ---------------------------------------------------------------- sampling
     def sample(self, batch_size: int, env: VecNormalize | None = None) -> EMACReplayBufferSamples:  # type: ignore[override]
