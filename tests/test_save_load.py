@@ -42,9 +42,8 @@ def test_loaded_model_in_a_fresh_process_acts_identically(trained, tmp_path):
         "actions, _ = model.predict(np.load(sys.argv[2]), deterministic=True)\n"
         "print(json.dumps({'actions': actions.tolist(), 'slots': model.replay_buffer.memory.n_slots}))\n"
     )
-    out = subprocess.run(
-        [sys.executable, "-c", script, str(path), str(tmp_path / "obs.npy")], capture_output=True, text=True, check=True
-    )
+    out = subprocess.run([sys.executable, "-c", script, str(path), str(tmp_path / "obs.npy")], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
     result = json.loads(out.stdout.strip().splitlines()[-1])
     assert result["slots"] == 400  # the memory came back, not an empty one
     np.testing.assert_array_equal(np.array(result["actions"], dtype=np.float32), expected)
