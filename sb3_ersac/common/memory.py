@@ -122,7 +122,7 @@ class EpisodicMemory:
         self.cache_index = {key: th.full((n_slots, length), -1, dtype=th.long, **kw) for key in self.cached_keys}
         self.cache_distance = {key: th.full((n_slots, length), math.inf, **kw) for key in self.cached_keys}
         self.cache_bound = {key: th.full((n_slots,), math.inf, **kw) for key in self.cached_keys}
-        # 0.5 ((1 - eps) |k|^2 - bound^2): slot j enters this list if q.k >= threshold - 0.5 (1 - eps) |q|^2,
+        # 0.5 ((1 - eps) |k|^2 - bound^2): slot j enters this list if q.k >= threshold + 0.5 (1 - eps) |q|^2,
         # i.e. |q - k|^2 <= bound^2 with a margin above the float32 error of the expansion.
         self.cache_threshold = {key: th.full((n_slots,), -math.inf, **kw) for key in self.cached_keys}
         self.key_norms = {key: th.zeros(n_slots, **kw) for key in ("state", "state_action")}  # |k|^2
@@ -349,7 +349,7 @@ class EpisodicMemory:
             self.cache_bound[key][new] = exact[:, length] if n_keep > length else math.inf
             self._refresh_threshold(key, new)
 
-            rhs = self.cache_threshold[key][:n].unsqueeze(0) - 0.5 * (1 - 1e-5) * norms[new].unsqueeze(1)
+            rhs = self.cache_threshold[key][:n].unsqueeze(0) + 0.5 * (1 - 1e-5) * norms[new].unsqueeze(1)
             candidate = dots >= rhs
             for j in range(n_written):
                 rows = th.nonzero(candidate[j]).squeeze(1)
@@ -389,7 +389,7 @@ class EpisodicMemory:
     def _drop_from_lists(self, key: KeyName, slots: th.Tensor, n: int) -> None:
         """Remove overwritten ``slots`` from every list; search again where fewer than K remain."""
         index, distance, bound = self.cache_index[key], self.cache_distance[key], self.cache_bound[key]
-        held = (index[:n].unsqueeze(-1) == slots).any(-1)  # (n, length)
+        held = index[:n] == slots[0] if slots.numel() == 1 else (index[:n].unsqueeze(-1) == slots).any(-1)  # (n, length)
         rows = th.nonzero(held.any(1)).squeeze(1)
         if rows.numel() == 0:
             return
