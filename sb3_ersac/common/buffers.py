@@ -35,6 +35,28 @@ def check_box_spaces(algo: str, observation_space: spaces.Space, action_space: s
         )
 
 
+def check_number(name: str, value: Any, low: float = -math.inf, high: float = math.inf) -> None:
+    """Raise one sentence unless ``value`` is a finite real number in ``[low, high]``."""
+    ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+    if not ok or not math.isfinite(value) or not low <= value <= high:
+        if math.isfinite(low) and math.isfinite(high):
+            bounds = f" in [{low:g}, {high:g}]"
+        elif math.isfinite(low):
+            bounds = f" of at least {low:g}"
+        else:
+            bounds = ""
+        raise ValueError(f"{name} must be a finite number{bounds}; got {value!r}.")
+
+
+def check_memory_usage(algo: str, optimize_memory_usage: bool) -> None:
+    """The memory needs every next observation, which SB3's memory-optimised buffer does not keep."""
+    if optimize_memory_usage:
+        raise ValueError(
+            f"{algo} does not support optimize_memory_usage=True: the memory needs every next observation. "
+            "Set optimize_memory_usage=False."
+        )
+
+
 def check_positive_int(name: str, value: Any) -> None:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
         raise ValueError(f"{name} must be an integer of at least 1; got {value!r}.")
@@ -129,13 +151,8 @@ class EpisodicReplayBuffer(MemoryReplayBuffer):
         use_neighbor_cache: bool = True,
     ) -> None:
         check_box_spaces("EpisodicReplayBuffer", observation_space, action_space)
-        if optimize_memory_usage:
-            raise ValueError(
-                "EpisodicReplayBuffer does not support optimize_memory_usage=True: the memory needs every "
-                "next observation. Set optimize_memory_usage=False."
-            )
-        if not isinstance(eta, (int, float, np.floating)) or isinstance(eta, bool) or not math.isfinite(eta):
-            raise ValueError(f"eta must be a finite number; got {eta!r}.")
+        check_memory_usage("EpisodicReplayBuffer", optimize_memory_usage)
+        check_number("eta", eta)
         for name, value in (("n_neighbors", n_neighbors), ("key_dim", key_dim), ("trajectory_length", trajectory_length)):
             check_positive_int(name, value)
         if return_horizon is None:

@@ -10,7 +10,13 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecNormalize
 
-from sb3_ersac.common.buffers import MemoryReplayBuffer, check_box_spaces, check_positive_int
+from sb3_ersac.common.buffers import (
+    MemoryReplayBuffer,
+    check_box_spaces,
+    check_memory_usage,
+    check_number,
+    check_positive_int,
+)
 from sb3_ersac.common.memory import EpisodicMemory, Neighbors, neighbor_weights
 
 # Added to the shifted returns before the power, so the lowest-return slot keeps a small chance.
@@ -34,14 +40,6 @@ class EMACReplayBufferSamples(NamedTuple):
     discounts: th.Tensor | None  # always None: one-step transitions
     memory_values: th.Tensor
     memory_valid: th.Tensor
-
-
-def check_number(name: str, value: Any, low: float, high: float = math.inf) -> None:
-    """Raise one sentence unless ``value`` is a real number in ``[low, high]``."""
-    ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
-    if not ok or not math.isfinite(value) or not low <= value <= high:
-        bounds = f"in [{low:g}, {high:g}]" if math.isfinite(high) else f"of at least {low:g}"
-        raise ValueError(f"{name} must be a finite number {bounds}; got {value!r}.")
 
 
 def is_valid_temperature(value: Any) -> bool:
@@ -111,11 +109,7 @@ class EMACReplayBuffer(MemoryReplayBuffer):
         seed: int | None = None,
     ) -> None:
         check_box_spaces("EMACReplayBuffer", observation_space, action_space)
-        if optimize_memory_usage:
-            raise ValueError(
-                "EMACReplayBuffer does not support optimize_memory_usage=True: the memory needs every "
-                "next observation. Set optimize_memory_usage=False."
-            )
+        check_memory_usage("EMACReplayBuffer", optimize_memory_usage)
         check_positive_int("n_neighbors", n_neighbors)
         check_positive_int("key_dim", key_dim)
         check_number("return_priority", return_priority, 0.0)

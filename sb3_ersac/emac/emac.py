@@ -21,9 +21,9 @@ from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.td3.td3 import TD3
 from torch.nn import functional as F
 
-from sb3_ersac.common.buffers import check_box_spaces
+from sb3_ersac.common.buffers import check_box_spaces, check_number
 from sb3_ersac.common.memory import EpisodicMemory
-from sb3_ersac.emac.buffers import EMACReplayBuffer, check_number
+from sb3_ersac.emac.buffers import EMACReplayBuffer
 from sb3_ersac.emac.policies import MlpPolicy
 from sb3_ersac.ersac.ersac import check_off_policy_options
 

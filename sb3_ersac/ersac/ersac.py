@@ -21,7 +21,7 @@ from stable_baselines3.common.save_util import open_path
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from stable_baselines3.common.vec_env import VecEnv, unwrap_vec_normalize
 
-from sb3_ersac.common.buffers import EpisodicReplayBuffer, check_box_spaces
+from sb3_ersac.common.buffers import EpisodicReplayBuffer, check_box_spaces, check_memory_usage
 from sb3_ersac.common.memory import EpisodicMemory
 from sb3_ersac.ersac.policies import ERSACPolicy, PastStateExtractor
 
@@ -48,8 +48,7 @@ def check_off_policy_options(
         raise ValueError(
             f"{algo} does not support n_steps={n_steps}: the episodic memory uses one-step transitions. Set n_steps=1."
         )
-    if optimize_memory_usage:
-        raise ValueError(f"{algo} does not support optimize_memory_usage=True: the memory needs every next observation.")
+    check_memory_usage(algo, optimize_memory_usage)
     if replay_buffer_class is not None and not (
         isinstance(replay_buffer_class, type) and issubclass(replay_buffer_class, required)
     ):
