@@ -1,0 +1,1 @@
+"""Rerunnable experiments: the study runner and its report."""

@@ -1,0 +1,92 @@
+"""``python -m sb3_ersac.study``: the paper's experiments as a resumable grid of rl-zoo3 runs, and their report.
+
+Examples::
+
+    # Table 1 grid with the reward-scale control, 5 seeds, budgets from the packaged configs
+    python -m sb3_ersac.study run --algos ersac sac sac-rscale td3 ddpg emac \\
+        --envs Pendulum-v1 InvertedPendulum-v5 --seeds 0-4
+    # the eta ablation (the task's default eta is the ersac run itself)
+    python -m sb3_ersac.study run --algos ersac --etas 0 0.05 0.25 0.5 0.75 1.0 --envs Pendulum-v1 --seeds 0-2
+    python -m sb3_ersac.study status --algos ersac sac --envs Pendulum-v1 --seeds 0-4
+    python -m sb3_ersac.study report --out docs/results
+
+Run it again with the same arguments to resume: finished runs are skipped, half-finished ones redone.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+
+from sb3_ersac.study.report import write_report
+from sb3_ersac.study.runner import eta_variant, missing, parse_seeds, plan, run_study
+
+
+def _add_grid_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--algos", nargs="+", default=["ersac", "sac", "sac-rscale", "td3", "ddpg", "emac"], help="variants")
+    parser.add_argument("--etas", nargs="*", type=float, default=[], help="add the ablation variants ersac-eta<value>")
+    parser.add_argument("--envs", nargs="+", required=True)
+    parser.add_argument("--seeds", nargs="+", default=["0-4"], help="e.g. 0-4, or 0 1 2")
+    parser.add_argument("-n", "--n-timesteps", type=int, default=None, help="override the packaged budgets")
+    parser.add_argument("--eval-freq", type=int, default=None, help="default 1000 (100 on InvertedPendulum), as the paper")
+    parser.add_argument("--eval-episodes", type=int, default=10)
+    parser.add_argument("--bias-freq", type=int, default=None, help="Q-bias every this many steps (default: 10 per run)")
+    parser.add_argument("--study-dir", default="logs/study")
+
+
+def _specs(args: argparse.Namespace):
+    variants = list(dict.fromkeys([*args.algos, *(eta_variant(eta) for eta in args.etas)]))
+    return plan(
+        variants, args.envs, parse_seeds(args.seeds), args.n_timesteps, args.eval_freq, args.eval_episodes, args.bias_freq
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m sb3_ersac.study", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    commands = parser.add_subparsers(dest="command", required=True)
+    run = commands.add_parser("run", help="train every missing run of the grid")
+    _add_grid_arguments(run)
+    run.add_argument(
+        "--workers", type=int, default=None, help="runs at a time, one torch thread each (default: the CPU count)"
+    )
+    run.add_argument("--dry-run", action="store_true", help="only list the runs to train")
+    run.add_argument("--params", nargs="*", default=[], help="more rl-zoo3 -params for every run, e.g. learning_starts:100")
+    status = commands.add_parser("status", help="list the runs of the grid that are missing, and the command that trains them")
+    _add_grid_arguments(status)
+    report = commands.add_parser("report", help="aggregate the finished runs into tables, curves and CSVs")
+    report.add_argument("--study-dir", default="logs/study")
+    report.add_argument("--out", default="docs/results")
+    report.add_argument("--variants", nargs="*", default=None, help="Table 1's columns, in order")
+    args = parser.parse_args(argv)
+
+    if args.command == "report":
+        written = write_report(args.study_dir, args.out, args.variants)
+        if not written:
+            print(f"{args.study_dir} has no finished runs yet: nothing to report.")
+        return 0
+    try:
+        specs = _specs(args)
+    except ValueError as error:
+        parser.error(str(error))
+    todo = missing(specs, args.study_dir)
+    if args.command == "status" or args.dry_run:
+        print(f"{len(specs) - len(todo)} of {len(specs)} runs finished in {args.study_dir}; missing:")
+        for spec in todo:
+            print(f"  {spec.label} ({spec.n_timesteps} steps)")
+        if todo and args.command == "status":
+            print(
+                "train them with:\n  python -m sb3_ersac.study run " + shlex.join(sys.argv[2:] if argv is None else argv[1:])
+            )
+        return 0
+    failed = run_study(specs, args.study_dir, args.workers, args.params)
+    if failed:
+        print("failed: " + ", ".join(spec.label for spec in failed))
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

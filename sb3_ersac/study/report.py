@@ -1,0 +1,435 @@
+"""A study's finished runs, aggregated into ``docs/results/``: Table 1, an IQM summary, curves, Q-bias, eta ablation.
+
+The runner writes ``<study>/runs/<variant>/<env>/seed<k>/`` with ``progress.csv`` (SB3's CSV log), rl-zoo3's
+``<algo>/<env>_1/evaluations.npz`` and, last, ``run.json``: a run counts only once ``run.json`` exists.
+The score of a run is its best mean evaluation reward (max over evaluations of the mean over episodes), the
+metric of the paper's Table 1. Every PNG gets a CSV beside it holding exactly the numbers plotted, so a
+figure can be checked or redrawn without the runs.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+from collections import defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from sb3_ersac.zoo.results import Run, find_runs
+
+# Table 1's columns, in this order; the other variants (ablations) only appear in their own figures.
+MAIN_VARIANTS = ("ersac", "sac", "sac-rscale", "td3", "ddpg", "emac")
+
+
+@dataclass
+class StudyRun:
+    """One finished run of a study: what its ``run.json`` says and its evaluations (rl-zoo3's ``Run``)."""
+
+    path: Path
+    variant: str
+    algo: str
+    env: str
+    seed: int
+    n_timesteps: int
+    eta: float | None
+    reward_scale: float | None
+    info: dict  # the whole run.json
+    evaluations: Run
+
+    @property
+    def score(self) -> float:
+        """Best mean evaluation reward."""
+        return self.evaluations.best_mean_reward
+
+
+def _float_or_none(value) -> float | None:
+    return None if value is None else float(value)
+
+
+def load_study(study_dir: str | os.PathLike) -> list[StudyRun]:
+    """The finished runs of ``study_dir`` (those with a ``run.json``), sorted by env, variant and seed."""
+    runs = []
+    for info_file in Path(study_dir, "runs").glob("*/*/seed*/run.json"):
+        info = json.loads(info_file.read_text())
+        # run.json is written after training, so find_runs' final-model check is not needed.
+        found = find_runs(info_file.parent, info["algo"], info["env"], finished_only=False)
+        if not found:
+            print(f"skipping {info_file.parent}: run.json but no evaluations.npz")
+            continue
+        runs.append(
+            StudyRun(
+                path=info_file.parent,
+                variant=info["variant"],
+                algo=info["algo"],
+                env=info["env"],
+                seed=int(info["seed"]),
+                n_timesteps=int(info["n_timesteps"]),
+                eta=_float_or_none(info.get("eta")),
+                reward_scale=_float_or_none(info.get("reward_scale")),
+                info=info,
+                evaluations=found[-1],
+            )
+        )
+    return sorted(runs, key=lambda run: (run.env, run.variant, run.seed))
+
+
+def _envs(runs: list[StudyRun]) -> list[str]:
+    return sorted({run.env for run in runs})
+
+
+def _short_steps(n: int) -> str:
+    """20000 -> 20k, 1000000 -> 1M."""
+    if n >= 1_000_000:
+        return f"{n / 1_000_000:g}M"
+    return f"{n / 1000:g}k" if n >= 1000 else str(n)
+
+
+def table_rows(runs: list[StudyRun], variants: list[str]) -> list[dict]:
+    """Table 1 in long format: one row per (env, variant) with runs, mean ± std (ddof=0) of the scores over seeds.
+
+    ``n_timesteps`` is the step budget, or ``min-max`` when the runs of a cell had different ones."""
+    rows = []
+    for env in _envs(runs):
+        for variant in variants:
+            cell = [run for run in runs if run.env == env and run.variant == variant]
+            if not cell:
+                continue
+            scores = np.array([run.score for run in cell])
+            steps = sorted({run.n_timesteps for run in cell})
+            rows.append(
+                {
+                    "env": env,
+                    "variant": variant,
+                    "n_seeds": len(cell),
+                    "n_timesteps": str(steps[0]) if len(steps) == 1 else f"{steps[0]}-{steps[-1]}",
+                    "mean": float(scores.mean()),
+                    "std": float(scores.std()),
+                    "seeds": " ".join(str(run.seed) for run in cell),
+                    "values": " ".join(str(float(score)) for score in scores),
+                }
+            )
+    return rows
+
+
+def format_table(rows: list[dict], variants: list[str]) -> str:
+    """Markdown of :func:`table_rows`: one row per task, one column per variant, ``–`` where no run finished."""
+    cells = {(row["env"], row["variant"]): row for row in rows}
+    lines = ["| Task | " + " | ".join(variants) + " |", "|---" * (len(variants) + 1) + "|"]
+    for env in sorted({row["env"] for row in rows}):
+        line = [env]
+        for variant in variants:
+            row = cells.get((env, variant))
+            if row is None:
+                line.append("–")
+                continue
+            steps = "-".join(_short_steps(int(n)) for n in row["n_timesteps"].split("-"))
+            seeds = f"{row['n_seeds']} seed{'s' if row['n_seeds'] > 1 else ''}"
+            line.append(f"{row['mean']:.1f} ± {row['std']:.1f} ({seeds}, {steps} steps)")
+        lines.append("| " + " | ".join(line) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def normalized_scores(runs: list[StudyRun], variants: list[str]) -> dict[str, dict[str, np.ndarray]]:
+    """env -> variant -> the runs' scores, min-max normalised per task over all runs of ``variants`` on it.
+
+    Rewards of different tasks have unrelated scales; after this the worst run of a task is 0 and the best 1,
+    so tasks can be pooled. A task where every run scored the same gives 0.5 to all."""
+    normalized = {}
+    for env in _envs(runs):
+        cells = {}
+        for variant in variants:
+            scores = np.array([run.score for run in runs if run.env == env and run.variant == variant])
+            if len(scores):
+                cells[variant] = scores
+        if not cells:
+            continue
+        every = np.concatenate(list(cells.values()))
+        low, high = every.min(), every.max()
+        normalized[env] = {
+            variant: (scores - low) / (high - low) if high > low else np.full(len(scores), 0.5)
+            for variant, scores in cells.items()
+        }
+    return normalized
+
+
+def iqm(scores: np.ndarray, axis: int = -1) -> np.ndarray:
+    """Interquartile mean along ``axis``: the mean of the middle 50%, exactly ``scipy.stats.trim_mean(scores, 0.25)``
+    (which cuts ``int(0.25 * n)`` values at each end). Written here because scipy is not a dependency."""
+    scores = np.sort(np.asarray(scores, dtype=np.float64), axis=axis)
+    n = scores.shape[axis]
+    cut = int(0.25 * n)
+    return np.take(scores, np.arange(cut, n - cut), axis=axis).mean(axis=axis)
+
+
+def bootstrap_ci(scores: np.ndarray, n_resamples: int = 2000, seed: int = 0, confidence: float = 0.95) -> tuple[float, float]:
+    """Percentile bootstrap confidence interval of the IQM over runs; NaN with fewer than 2 runs.
+
+    The same computation as ``scipy.stats.bootstrap((scores,), iqm, method="percentile", rng=seed)``: resampled
+    indices from ``default_rng(seed).integers(0, n, (n_resamples, n))``, linear percentiles."""
+    scores = np.asarray(scores, dtype=np.float64)
+    if len(scores) < 2:
+        return float("nan"), float("nan")
+    resampled = scores[np.random.default_rng(seed).integers(0, len(scores), (n_resamples, len(scores)))]
+    alpha = (1 - confidence) / 2
+    low, high = np.percentile(iqm(resampled, axis=-1), [100 * alpha, 100 * (1 - alpha)])
+    return float(low), float(high)
+
+
+def aggregate_rows(runs: list[StudyRun], variants: list[str], n_resamples: int = 2000, seed: int = 0) -> list[dict]:
+    """IQM and 95% bootstrap CI of the normalised scores per variant: pooled over tasks (``task="all"``), then per task."""
+    normalized = normalized_scores(runs, variants)
+    pooled = {variant: [cells[variant] for cells in normalized.values() if variant in cells] for variant in variants}
+    groups = [("all", variant, np.concatenate(parts)) for variant, parts in pooled.items() if parts]
+    groups += [(env, variant, scores) for env, cells in normalized.items() for variant, scores in cells.items()]
+    rows = []
+    for task, variant, scores in groups:
+        low, high = bootstrap_ci(scores, n_resamples, seed)
+        rows.append(dict(task=task, variant=variant, n_runs=len(scores), iqm=float(iqm(scores)), ci_low=low, ci_high=high))
+    return rows
+
+
+def _stack(series: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """(timesteps, values of shape (n_runs, length)) of several runs' (timesteps, values), truncated to the shortest.
+
+    Aligned by position, not by timestep value: evaluations (and bias measurements) follow the same schedule in
+    every run, but a value logged at an episode end lands a few steps apart in different seeds. The timesteps
+    are the mean over runs (the exact values when they agree)."""
+    length = min(len(timesteps) for timesteps, _ in series)
+    timesteps = np.stack([timesteps[:length] for timesteps, _ in series]).mean(axis=0).round().astype(int)
+    return timesteps, np.stack([values[:length] for _, values in series])
+
+
+def curve_rows(runs: list[StudyRun], variants: list[str], env: str) -> list[dict]:
+    """Learning curves on ``env``: per variant, mean and std over seeds of the mean evaluation reward."""
+    rows = []
+    for variant in variants:
+        cell = [run for run in runs if run.env == env and run.variant == variant]
+        if not cell:
+            continue
+        timesteps, curves = _stack([(run.evaluations.timesteps, run.evaluations.mean_curve) for run in cell])
+        for timestep, mean, std in zip(timesteps, curves.mean(axis=0), curves.std(axis=0)):
+            rows.append(dict(variant=variant, timestep=int(timestep), mean=float(mean), std=float(std), n_seeds=len(cell)))
+    return rows
+
+
+def read_bias(progress_csv: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """(``time/total_timesteps``, ``bias/mean``, ``bias/normalized``) of the rows of an SB3 ``progress.csv`` that have a
+    bias value (SB3 leaves the other cells empty); ``bias/normalized`` is NaN where absent. None without any."""
+    if not Path(progress_csv).is_file():
+        return None
+    with open(progress_csv, newline="") as file:
+        rows = [row for row in csv.DictReader(file) if row.get("bias/mean") and row.get("time/total_timesteps")]
+    if not rows:
+        return None
+    timesteps = np.array([int(float(row["time/total_timesteps"])) for row in rows])
+    bias = np.array([float(row["bias/mean"]) for row in rows])
+    normalized = np.array([float(row.get("bias/normalized") or "nan") for row in rows])
+    return timesteps, bias, normalized
+
+
+def qbias_rows(runs: list[StudyRun], variants: list[str]) -> list[dict]:
+    """Q-value bias over training per (env, variant): mean and std over the seeds that logged it."""
+    rows = []
+    for env in _envs(runs):
+        for variant in variants:
+            logs = [read_bias(run.path / "progress.csv") for run in runs if run.env == env and run.variant == variant]
+            logs = [log for log in logs if log is not None]
+            if not logs:
+                continue
+            timesteps, bias = _stack([(log[0], log[1]) for log in logs])
+            _, normalized = _stack([(log[0], log[2]) for log in logs])
+            for i, timestep in enumerate(timesteps):
+                rows.append(
+                    {
+                        "env": env,
+                        "variant": variant,
+                        "timestep": int(timestep),
+                        "bias_mean": float(bias[:, i].mean()),
+                        "bias_std": float(bias[:, i].std()),
+                        "normalized_mean": float(normalized[:, i].mean()),
+                        "normalized_std": float(normalized[:, i].std()),
+                        "n_seeds": len(logs),
+                    }
+                )
+    return rows
+
+
+def eta_ablation_rows(runs: list[StudyRun]) -> list[dict]:
+    """Score vs. eta per env over the ersac-family runs (``ersac`` and ``ersac-eta*``), grouped by run.json's ``eta``.
+
+    Only envs with an ablation variant, and only the seeds every ersac-family variant of the env has: the
+    default-eta ``ersac`` runs usually have more seeds, and points over different seeds would not compare."""
+    family = [run for run in runs if (run.variant == "ersac" or run.variant.startswith("ersac-eta")) and run.eta is not None]
+    rows = []
+    for env in _envs(family):
+        in_env = [run for run in family if run.env == env]
+        variants = {run.variant for run in in_env}
+        if variants == {"ersac"}:
+            continue
+        seeds = set.intersection(*({run.seed for run in in_env if run.variant == variant} for variant in variants))
+        by_eta: dict[float, dict[int, float]] = defaultdict(dict)
+        for run in in_env:
+            if run.seed in seeds:
+                by_eta[run.eta].setdefault(run.seed, run.score)  # one run per seed where two variants share an eta
+        for eta, scores in sorted(by_eta.items()):
+            values = np.array([score for _, score in sorted(scores.items())])
+            rows.append(
+                {
+                    "env": env,
+                    "eta": eta,
+                    "n_seeds": len(values),
+                    "mean": float(values.mean()),
+                    "std": float(values.std()),
+                    "seeds": " ".join(str(seed) for seed in sorted(scores)),
+                }
+            )
+    return rows
+
+
+def _seeds_label(seeds: str) -> str:
+    """'0 1 2' -> '0-2'; seeds that are not a run of consecutive integers stay listed."""
+    numbers = [int(seed) for seed in seeds.split()]
+    if len(numbers) > 1 and numbers == list(range(numbers[0], numbers[-1] + 1)):
+        return f"{numbers[0]}-{numbers[-1]}"
+    return " ".join(map(str, numbers))
+
+
+def _write_csv(path: Path, rows: list[dict]) -> Path:
+    with open(path, "w", newline="") as file:
+        writer = csv.DictWriter(file, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    return path
+
+
+def _pyplot():
+    # matplotlib is an optional dependency (the zoo/dev extras): imported only when a report is drawn.
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import pyplot
+
+    return pyplot
+
+
+def _save(figure, path: Path) -> Path:
+    figure.tight_layout()
+    figure.savefig(path, dpi=120)
+    _pyplot().close(figure)
+    return path
+
+
+def _slug(env: str) -> str:
+    return env.replace("/", "_")
+
+
+def _write_aggregate(rows: list[dict], out_dir: Path) -> list[Path]:
+    pooled = [row for row in rows if row["task"] == "all"]
+    figure, axes = _pyplot().subplots(figsize=(6.4, 0.5 * len(pooled) + 1.8))
+    y = np.arange(len(pooled))[::-1]
+    centre = np.array([row["iqm"] for row in pooled])
+    low = np.nan_to_num(centre - np.array([row["ci_low"] for row in pooled]))
+    high = np.nan_to_num(np.array([row["ci_high"] for row in pooled]) - centre)
+    axes.errorbar(centre, y, xerr=[low, high], fmt="o", capsize=4)
+    axes.set_yticks(y, [f"{row['variant']} ({row['n_runs']} runs)" for row in pooled])
+    axes.set_xlim(-0.05, 1.05)
+    axes.set_xlabel("IQM of normalised score (95% bootstrap CI)")
+    axes.set_title("Best mean eval reward, min-max normalised per task\nover all runs of these variants, pooled over tasks")
+    axes.grid(alpha=0.3, axis="x")
+    return [_write_csv(out_dir / "aggregate.csv", rows), _save(figure, out_dir / "aggregate.png")]
+
+
+def _write_curves(rows: list[dict], env: str, out_dir: Path) -> list[Path]:
+    figure, axes = _pyplot().subplots(figsize=(6.4, 4.2))
+    for variant in dict.fromkeys(row["variant"] for row in rows):
+        curve = [row for row in rows if row["variant"] == variant]
+        timesteps = [row["timestep"] for row in curve]
+        mean, std = np.array([row["mean"] for row in curve]), np.array([row["std"] for row in curve])
+        (line,) = axes.plot(timesteps, mean, marker="o", markersize=3, label=f"{variant} ({curve[0]['n_seeds']} seeds)")
+        axes.fill_between(timesteps, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+    axes.set_xlabel("environment steps")
+    axes.set_ylabel("mean evaluation reward (± std over seeds)")
+    axes.set_title(env)
+    axes.grid(alpha=0.3)
+    axes.legend()
+    name = f"curves_{_slug(env)}"
+    return [_save(figure, out_dir / f"{name}.png"), _write_csv(out_dir / f"{name}.csv", rows)]
+
+
+def _write_qbias(rows: list[dict], out_dir: Path) -> list[Path]:
+    written = []
+    for env in dict.fromkeys(row["env"] for row in rows):
+        figure, (raw, normalized) = _pyplot().subplots(1, 2, figsize=(10, 4))
+        for variant in dict.fromkeys(row["variant"] for row in rows if row["env"] == env):
+            curve = [row for row in rows if row["env"] == env and row["variant"] == variant]
+            timesteps = [row["timestep"] for row in curve]
+            for axes, key in ((raw, "bias"), (normalized, "normalized")):
+                mean = np.array([row[f"{key}_mean"] for row in curve])
+                std = np.array([row[f"{key}_std"] for row in curve])
+                (line,) = axes.plot(timesteps, mean, label=f"{variant} ({curve[0]['n_seeds']} seeds)")
+                axes.fill_between(timesteps, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+        raw.set_title(f"{env}: Q(s, a) - Monte-Carlo return")
+        normalized.set_title("bias / max(|MC return|, 10)")
+        for axes in (raw, normalized):
+            axes.axhline(0, color="black", linewidth=0.8)
+            axes.set_xlabel("environment steps")
+            axes.grid(alpha=0.3)
+        raw.legend()
+        written.append(_save(figure, out_dir / f"qbias_{_slug(env)}.png"))
+    return [*written, _write_csv(out_dir / "qbias.csv", rows)]
+
+
+def _write_eta_ablation(rows: list[dict], out_dir: Path) -> list[Path]:
+    envs = list(dict.fromkeys(row["env"] for row in rows))
+    figure, panels = _pyplot().subplots(1, len(envs), figsize=(4.5 * len(envs), 3.8), squeeze=False)
+    for axes, env in zip(panels[0], envs):
+        points = [row for row in rows if row["env"] == env]
+        etas = [row["eta"] for row in points]
+        axes.errorbar(etas, [row["mean"] for row in points], yerr=[row["std"] for row in points], marker="o", capsize=4)
+        if min(etas) > 0:
+            axes.set_xscale("log")
+            axes.minorticks_off()
+        axes.set_xticks(etas, [f"{eta:g}" for eta in etas])
+        axes.set_title(f"{env} (seeds {_seeds_label(points[0]['seeds'])})")
+        axes.set_xlabel("eta")
+        axes.set_ylabel("best mean eval reward (± std)")
+        axes.grid(alpha=0.3)
+    figure.suptitle("ERSAC: eta ablation, every eta on the same seeds")
+    return [_save(figure, out_dir / "eta_ablation.png"), _write_csv(out_dir / "eta_ablation.csv", rows)]
+
+
+def write_report(
+    study_dir: str | os.PathLike,
+    out_dir: str | os.PathLike,
+    main_variants: list[str] | None = None,
+    bootstrap_samples: int = 2000,
+    seed: int = 0,
+) -> list[Path]:
+    """Write the report of ``study_dir`` into ``out_dir`` and return the paths written (a file whose data is absent
+    is not written). ``main_variants``: Table 1's columns in order, default :data:`MAIN_VARIANTS` present."""
+    runs = load_study(study_dir)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    present = {run.variant for run in runs}
+    variants = [variant for variant in (main_variants or MAIN_VARIANTS) if variant in present]
+    main = [run for run in runs if run.variant in variants]
+    written = []
+    if main:
+        rows = table_rows(main, variants)
+        (out_dir / "table.md").write_text(format_table(rows, variants))
+        written += [out_dir / "table.md", _write_csv(out_dir / "table.csv", rows)]
+        written += _write_aggregate(aggregate_rows(main, variants, bootstrap_samples, seed), out_dir)
+        for env in _envs(main):
+            written += _write_curves(curve_rows(main, variants, env), env, out_dir)
+        bias = qbias_rows(main, variants)
+        if bias:
+            written += _write_qbias(bias, out_dir)
+    ablation = eta_ablation_rows(runs)
+    if ablation:
+        written += _write_eta_ablation(ablation, out_dir)
+    for path in written:
+        print(f"wrote {path}")
+    return written

@@ -1,0 +1,389 @@
+"""A resumable grid of rl-zoo3 training runs: every missing (variant, env, seed), a few at a time.
+
+Each run is the literal ``python -m rl_zoo3.train`` command (``sb3_ersac.zoo.results.train_command``) with
+sb3-ersac's packaged config of its algorithm, written to its own folder::
+
+    <study>/runs/<variant>/<env>/seed<k>/
+        train.log                           the run's stdout and stderr
+        progress.csv                        SB3's logger (CSVLogCallback), incl. the Q-bias rows
+        <algo>/<env>_1/evaluations.npz      rl-zoo3's EvalCallback
+        run.json                            written last, atomically: the run counts only once it exists
+
+A folder without ``run.json`` is a run that was stopped half-way: it is deleted and trained again, never
+counted. Variants are the five algorithms plus two kinds of derived runs:
+
+* ``sac-rscale``: stock SAC whose rewards are multiplied by the mean reward scale ``|r^e| / |r|`` that the
+  ERSAC run of the same env and seed saw (the control for "retrieval helps" against "a larger reward helps");
+  it waits for that ERSAC run.
+* ``ersac-eta<value>``: ERSAC with ``eta`` overridden (the ablation).
+"""
+
+from __future__ import annotations
+
+import csv
+import datetime
+import json
+import os
+import shutil
+import signal
+import subprocess
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import yaml
+
+from sb3_ersac.zoo import hyperparams_path
+from sb3_ersac.zoo.results import find_runs, train_command
+
+ALGORITHMS = ("ersac", "sac", "td3", "ddpg", "emac")
+CONTROL = "sac-rscale"
+ETA_PREFIX = "ersac-eta"
+
+
+def parse_variant(variant: str) -> tuple[str, float | None]:
+    """``(rl-zoo3 algo, eta override)`` of a variant name; raise a one-sentence error for unknown names."""
+    if variant in ALGORITHMS:
+        return variant, None
+    if variant == CONTROL:
+        return "sac", None
+    if variant.startswith(ETA_PREFIX):
+        try:
+            eta = float(variant[len(ETA_PREFIX) :])
+        except ValueError:
+            eta = -1.0
+        if eta >= 0:
+            return "ersac", eta
+    raise ValueError(
+        f"Unknown variant {variant!r}: use one of {', '.join(ALGORITHMS)}, {CONTROL}, or {ETA_PREFIX}<value>"
+        f" (e.g. {ETA_PREFIX}0.25)."
+    )
+
+
+def eta_variant(eta: float) -> str:
+    return f"{ETA_PREFIX}{eta:g}"
+
+
+def packaged_setting(algo: str, env: str, key: str):
+    """A setting of ``env`` (or the ``default`` block) in sb3-ersac's packaged ``<algo>.yml``."""
+    with open(hyperparams_path(algo)) as file:
+        config = yaml.safe_load(file)
+    block = config.get(env, config.get("default", {}))
+    return block.get(key)
+
+
+def default_eval_freq(env: str) -> int:
+    """DESIGN.md section 4: every 1000 env steps, every 100 on InvertedPendulum."""
+    return 100 if env.startswith("InvertedPendulum") else 1000
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One run of the grid."""
+
+    variant: str
+    env: str
+    seed: int
+    n_timesteps: int
+    eval_freq: int
+    eval_episodes: int
+    bias_freq: int
+
+    @property
+    def algo(self) -> str:
+        return parse_variant(self.variant)[0]
+
+    @property
+    def eta(self) -> float | None:
+        """The effective eta of an ERSAC-family run (the override, else the packaged config's)."""
+        algo, override = parse_variant(self.variant)
+        if algo != "ersac":
+            return None
+        return override if override is not None else float(packaged_setting("ersac", self.env, "eta"))
+
+    @property
+    def label(self) -> str:
+        return f"{self.variant} {self.env} seed {self.seed}"
+
+    def folder(self, study_dir: Path) -> Path:
+        return Path(study_dir, "runs", self.variant, self.env, f"seed{self.seed}")
+
+    def source(self) -> RunSpec | None:
+        """The ERSAC run whose reward scale this control run needs."""
+        if self.variant != CONTROL:
+            return None
+        return RunSpec("ersac", self.env, self.seed, self.n_timesteps, self.eval_freq, self.eval_episodes, self.bias_freq)
+
+
+def is_finished(spec: RunSpec, study_dir: Path) -> bool:
+    return (spec.folder(study_dir) / "run.json").is_file()
+
+
+def read_run_info(spec: RunSpec, study_dir: Path) -> dict:
+    return json.loads((spec.folder(study_dir) / "run.json").read_text())
+
+
+def plan(
+    variants: Sequence[str],
+    envs: Sequence[str],
+    seeds: Sequence[int],
+    n_timesteps: int | None = None,
+    eval_freq: int | None = None,
+    eval_episodes: int = 10,
+    bias_freq: int | None = None,
+) -> list[RunSpec]:
+    """The grid in seed-major order (all of seed 0 first), so a study stopped early has whole seeds.
+
+    ``None`` budgets come from the packaged configs (n_timesteps) and DESIGN.md (eval_freq); the Q-bias
+    is measured ten times per run unless ``bias_freq`` says otherwise. An ablation variant whose eta is the
+    task's default is left out (the ``ersac`` run is that point), and a control run brings its ERSAC run."""
+    for variant in variants:
+        parse_variant(variant)
+    if eval_episodes < 1:
+        raise ValueError(f"eval_episodes must be a positive integer, got {eval_episodes}.")
+    specs: list[RunSpec] = []
+    for seed in seeds:
+        for env in envs:
+            for variant in variants:
+                algo, eta = parse_variant(variant)
+                if eta is not None and eta == float(packaged_setting("ersac", env, "eta")):
+                    continue
+                steps = n_timesteps or int(float(packaged_setting(algo, env, "n_timesteps")))
+                freq = eval_freq or default_eval_freq(env)
+                spec = RunSpec(variant, env, seed, steps, freq, eval_episodes, bias_freq or max(steps // 10, 1))
+                source = spec.source()
+                for needed in (source, spec):
+                    if needed is not None and needed not in specs:
+                        specs.append(needed)
+    return specs
+
+
+def mean_reward_scale(progress_csv: Path) -> float | None:
+    """Mean of the ``ersac/reward_scale`` rows of a run's log: each row is the mean over the updates since
+    the previous row, and rows come at a steady interval, so their mean is the run's average factor."""
+    if not progress_csv.is_file():
+        return None
+    with open(progress_csv, newline="") as file:
+        values = [float(row["ersac/reward_scale"]) for row in csv.DictReader(file) if row.get("ersac/reward_scale")]
+    return sum(values) / len(values) if values else None
+
+
+def _train_command(spec: RunSpec, study_dir: Path, extra_params: Sequence[str]) -> list[str]:
+    folder = spec.folder(study_dir)
+    callbacks = [
+        {"sb3_ersac.common.callbacks.CSVLogCallback": {"folder": str(folder)}},
+        {"sb3_ersac.common.callbacks.QBiasCallback": {"eval_freq": spec.bias_freq}},
+    ]
+    params = [f"callback:{callbacks!r}"]
+    _, eta = parse_variant(spec.variant)
+    if eta is not None:
+        params.append(f"eta:{eta!r}")
+    source = spec.source()
+    if source is not None:
+        scale = read_run_info(source, study_dir)["reward_scale"]
+        if scale is None:
+            raise RuntimeError(f"{source.label} logged no reward scale, so {spec.label} cannot be set up.")
+        wrapper = {"sb3_ersac.study.wrappers.ScaleReward": {"scale": scale}}
+        params.append(f"env_wrapper:{wrapper!r}")
+    params += list(extra_params)
+    return train_command(
+        spec.algo,
+        spec.env,
+        spec.seed,
+        folder,
+        n_timesteps=spec.n_timesteps,
+        eval_freq=spec.eval_freq,
+        eval_episodes=spec.eval_episodes,
+        unique=False,
+        extra=["-params", *params],
+    )
+
+
+def _write_run_info(spec: RunSpec, study_dir: Path, command: list[str], wall_s: float) -> dict:
+    folder = spec.folder(study_dir)
+    evaluations = find_runs(folder, spec.algo, spec.env, finished_only=True)
+    if not evaluations:
+        raise RuntimeError(f"{spec.label} exited cleanly but left no final model and evaluations in {folder}.")
+    info = {
+        "variant": spec.variant,
+        "algo": spec.algo,
+        "env": spec.env,
+        "seed": spec.seed,
+        "n_timesteps": spec.n_timesteps,
+        "eval_freq": spec.eval_freq,
+        "eval_episodes": spec.eval_episodes,
+        "bias_freq": spec.bias_freq,
+        "eta": spec.eta,
+        "reward_scale": mean_reward_scale(folder / "progress.csv") if spec.algo == "ersac" else None,
+        "control_scale": read_run_info(spec.source(), study_dir)["reward_scale"] if spec.source() else None,
+        "best_mean_reward": evaluations[-1].best_mean_reward,
+        "wall_s": round(wall_s, 1),
+        "finished": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "command": command,
+    }
+    temporary = folder / "run.json.tmp"
+    temporary.write_text(json.dumps(info, indent=2) + "\n")
+    os.replace(temporary, folder / "run.json")
+    return info
+
+
+def _duration(seconds: float) -> str:
+    if seconds < 60:
+        return f"{seconds:.0f}s"
+    minutes = int(round(seconds / 60))
+    return f"{minutes // 60}h{minutes % 60:02d}m" if minutes >= 60 else f"{minutes}m"
+
+
+class _Lock:
+    """One runner per study folder: two would train the same runs into the same folders."""
+
+    def __init__(self, study_dir: Path):
+        self.path = study_dir / "runner.pid"
+
+    def __enter__(self) -> _Lock:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        if self.path.is_file():
+            pid = int(self.path.read_text().strip() or 0)
+            if pid and pid != os.getpid() and _alive(pid):
+                raise RuntimeError(
+                    f"Another runner (pid {pid}) is working on {self.path.parent}; stop it first or use another --study-dir."
+                )
+        self.path.write_text(str(os.getpid()))
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.path.unlink(missing_ok=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def run_study(
+    specs: Sequence[RunSpec],
+    study_dir: str | os.PathLike,
+    workers: int | None = None,
+    extra_params: Sequence[str] = (),
+    poll_s: float = 2.0,
+) -> list[RunSpec]:
+    """Train every spec that has no ``run.json`` yet, ``workers`` at a time; return the runs that failed.
+
+    Half-finished folders are deleted first. On SIGINT/SIGTERM the running children are stopped and their
+    folders left unfinished, to be redone by the next call."""
+    study_dir = Path(study_dir)
+    workers = workers or os.cpu_count() or 1
+    environment = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    with _Lock(study_dir):
+        todo = [spec for spec in specs if not is_finished(spec, study_dir)]
+        total, skipped = len(specs), len(specs) - len(todo)
+        print(
+            f"study {study_dir}: {total} runs, {skipped} already finished, {len(todo)} to train, {workers} workers", flush=True
+        )
+        running: dict[RunSpec, tuple[subprocess.Popen, float, list[str]]] = {}
+        failed: list[RunSpec] = []
+        walls: dict[str, list[float]] = {}
+
+        def stop(signum, frame):
+            for process, _, _ in running.values():
+                process.terminate()
+            for process, _, _ in running.values():
+                process.wait()
+            raise KeyboardInterrupt(f"stopped by signal {signum}; unfinished runs will be redone next time")
+
+        previous = signal.signal(signal.SIGTERM, stop)
+        try:
+            while todo or running:
+                for spec in [spec for spec in todo if spec.source() in failed]:
+                    print(f"cannot start {spec.label}: {spec.source().label} failed", flush=True)
+                    todo.remove(spec)
+                    failed.append(spec)
+                blocked = {spec for spec in todo if spec.source() and not is_finished(spec.source(), study_dir)}
+                for spec in [spec for spec in todo if spec not in blocked][: max(workers - len(running), 0)]:
+                    todo.remove(spec)
+                    folder = spec.folder(study_dir)
+                    if folder.exists():
+                        print(f"redoing {spec.label}: its folder has no run.json (stopped half-way)", flush=True)
+                        shutil.rmtree(folder)
+                    folder.mkdir(parents=True)
+                    try:
+                        command = _train_command(spec, study_dir, extra_params)
+                    except RuntimeError as error:
+                        print(f"cannot start {spec.label}: {error}", flush=True)
+                        failed.append(spec)
+                        continue
+                    log = open(folder / "train.log", "w")
+                    process = subprocess.Popen(command, env=environment, stdout=log, stderr=subprocess.STDOUT)
+                    log.close()
+                    running[spec] = (process, time.time(), command)
+                    print(f"started {spec.label} ({spec.n_timesteps} steps)", flush=True)
+                for spec, (process, started, command) in list(running.items()):
+                    if process.poll() is None:
+                        continue
+                    del running[spec]
+                    wall = time.time() - started
+                    if process.returncode == 0:
+                        try:
+                            info = _write_run_info(spec, study_dir, command, wall)
+                        except RuntimeError as error:
+                            print(f"FAILED {spec.label}: {error}", flush=True)
+                            failed.append(spec)
+                            continue
+                        walls.setdefault(spec.variant, []).append(wall)
+                        done = total - len(todo) - len(running) - len(failed)
+                        print(
+                            f"[{done}/{total}] finished {spec.label} in {_duration(wall)}: best mean eval reward "
+                            f"{info['best_mean_reward']:.1f}; {_estimate(todo, running, walls, workers)}",
+                            flush=True,
+                        )
+                    else:
+                        print(
+                            f"FAILED {spec.label} (exit {process.returncode}); see {spec.folder(study_dir) / 'train.log'}",
+                            flush=True,
+                        )
+                        failed.append(spec)
+                if running:
+                    time.sleep(poll_s)
+        finally:
+            signal.signal(signal.SIGTERM, previous)
+            for process, _, _ in running.values():
+                process.terminate()
+                process.wait()
+    return failed
+
+
+def _estimate(todo: Sequence[RunSpec], running: dict, walls: dict[str, list[float]], workers: int) -> str:
+    """Time left: each remaining run costs the mean wall time of its variant so far (of all runs if new)."""
+    every = [wall for values in walls.values() for wall in values]
+    if not every:
+        return "time left unknown"
+    mean_all = sum(every) / len(every)
+
+    def cost(spec: RunSpec) -> float:
+        values = walls.get(spec.variant)
+        return sum(values) / len(values) if values else mean_all
+
+    left = sum(cost(spec) for spec in todo) + sum(cost(spec) / 2 for spec in running)
+    return f"about {_duration(left / workers)} left for {len(todo) + len(running)} runs"
+
+
+def missing(specs: Sequence[RunSpec], study_dir: str | os.PathLike) -> list[RunSpec]:
+    return [spec for spec in specs if not is_finished(spec, Path(study_dir))]
+
+
+def parse_seeds(text: Sequence[str]) -> list[int]:
+    """Seeds from ``0-4`` or ``0 1 2`` (or both)."""
+    seeds: list[int] = []
+    for part in text:
+        if "-" in part.strip("-"):
+            low, high = part.split("-")
+            seeds += list(range(int(low), int(high) + 1))
+        else:
+            seeds.append(int(part))
+    return seeds

@@ -1,0 +1,28 @@
+"""The reward-scale control's wrapper (a named class, so rl-zoo3's ``env_wrapper`` hyperparameter can build it)."""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+from gymnasium.core import ActType, ObsType
+
+
+class ScaleReward(gym.RewardWrapper, gym.utils.RecordConstructorArgs):
+    """Multiply every reward by ``scale``.
+
+    rl-zoo3 puts the ``env_wrapper`` outside SB3's ``Monitor``, so the episode returns that training logs and
+    ``EvalCallback`` report are the task's own, unscaled ones: only what the agent learns from changes."""
+
+    def __init__(self, env: gym.Env[ObsType, ActType], scale: float):
+        if not (isinstance(scale, (int, float)) and math.isfinite(scale) and scale > 0):
+            raise ValueError(f"ScaleReward: scale must be a positive finite number, got {scale!r}.")
+        gym.utils.RecordConstructorArgs.__init__(self, scale=scale)
+        gym.RewardWrapper.__init__(self, env)
+        self.scale = float(scale)
+
+    def reward(self, reward: float) -> float:
+        return self.scale * reward
+
+
+__all__ = ["ScaleReward"]
