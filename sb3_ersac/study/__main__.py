@@ -81,7 +81,11 @@ def main(argv: list[str] | None = None) -> int:
                 "train them with:\n  python -m sb3_ersac.study run " + shlex.join(sys.argv[2:] if argv is None else argv[1:])
             )
         return 0
-    failed = run_study(specs, args.study_dir, args.workers, args.params)
+    try:
+        failed = run_study(specs, args.study_dir, args.workers, args.params)
+    except KeyboardInterrupt as stopped:
+        print(stopped or "stopped; unfinished runs will be redone next time", flush=True)
+        return 130
     if failed:
         print("failed: " + ", ".join(spec.label for spec in failed))
         return 1

@@ -1,0 +1,113 @@
+"""Q-bias and CSV callbacks: the Monte-Carlo returns by hand, zero bias for an exact critic, real short runs."""
+
+import csv
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3 import DDPG, SAC, TD3
+
+from sb3_ersac import EMAC, ERSAC
+from sb3_ersac.common.callbacks import (
+    CSVLogCallback,
+    QBiasCallback,
+    discounted_returns_to_go,
+    measure_q_bias,
+    soft_returns_to_go,
+)
+
+GAMMA = 0.9
+
+
+def test_discounted_returns_by_hand():
+    returns = discounted_returns_to_go(np.array([1.0, 2.0, 3.0]), GAMMA)
+    # G_2 = 3, G_1 = 2 + 0.9 * 3, G_0 = 1 + 0.9 * 4.7
+    np.testing.assert_allclose(returns, [1 + 0.9 * 4.7, 4.7, 3.0])
+
+
+def test_soft_returns_by_hand():
+    rewards, log_probs, alpha = np.array([1.0, 2.0, 3.0]), np.array([-1.0, -2.0, 0.5]), 0.2
+    # Q(s_t, a_t) = r_t + gamma * (r_{t+1} - alpha log pi_{t+1}) + gamma^2 * (r_{t+2} - alpha log pi_{t+2}) ...
+    g2 = 3.0
+    g1 = 2.0 + GAMMA * (3.0 - alpha * 0.5)
+    g0 = 1.0 + GAMMA * (2.0 - alpha * -2.0) + GAMMA**2 * (3.0 - alpha * 0.5)
+    np.testing.assert_allclose(soft_returns_to_go(rewards, log_probs, alpha, GAMMA), [g0, g1, g2])
+
+
+class CountdownEnv(gym.Env):
+    """Deterministic: reward 1 every step, terminated after ``length`` steps, observation = steps taken / length."""
+
+    def __init__(self, length: int = 7):
+        self.length = length
+        self.observation_space = gym.spaces.Box(0.0, 1.0, (1,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+        self.t = 0
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return np.array([0.0], dtype=np.float32), {}
+
+    def step(self, action):
+        self.t += 1
+        return np.array([self.t / self.length], dtype=np.float32), 1.0, self.t >= self.length, False, {}
+
+
+class ExactCountdownCritic(th.nn.Module):
+    """The true Q of any policy on CountdownEnv: sum_{k < steps left} gamma^k."""
+
+    def __init__(self, length: int, gamma: float):
+        super().__init__()
+        self.length, self.gamma = length, gamma
+
+    def forward(self, observations: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, ...]:
+        steps_left = th.round(self.length * (1 - observations[:, :1]))
+        return ((1 - self.gamma**steps_left) / (1 - self.gamma),)
+
+
+def test_exact_critic_has_zero_bias():
+    env = CountdownEnv(length=7)
+    model = DDPG("MlpPolicy", env, gamma=GAMMA, seed=0)
+    model.critic = ExactCountdownCritic(7, GAMMA)
+    bias = measure_q_bias(model, env, n_states=20, max_steps_per_episode=5, seed=0)
+    assert bias.n_episodes == 4 and len(bias.q_values) == 20  # 5 states from each 7-step episode
+    np.testing.assert_allclose(bias.q_values, bias.mc_returns, atol=1e-5)
+    assert abs(bias.mean) < 1e-5 and abs(bias.normalized) < 1e-6
+    # and a critic that is off by +2 everywhere is measured as +2, normalised by max(|G|, 10)
+    model.critic = lambda obs, act: (ExactCountdownCritic(7, GAMMA)(obs, act)[0] + 2.0,)
+    shifted = measure_q_bias(model, env, n_states=20, max_steps_per_episode=5, seed=0)
+    assert shifted.mean == pytest.approx(2.0, abs=1e-5)
+    assert shifted.normalized == pytest.approx(0.2, abs=1e-5)
+
+
+def test_twin_critics_use_the_minimum():
+    env = CountdownEnv(length=4)
+    model = TD3("MlpPolicy", env, gamma=GAMMA, seed=0)
+    exact = ExactCountdownCritic(4, GAMMA)
+    model.critic = lambda obs, act: (exact(obs, act)[0] + 3.0, exact(obs, act)[0] - 1.0)
+    assert measure_q_bias(model, env, n_states=8, seed=0).mean == pytest.approx(-1.0, abs=1e-5)
+
+
+@pytest.mark.parametrize("algo", [SAC, TD3, ERSAC, EMAC])
+def test_callback_logs_bias_to_the_csv(tmp_path, algo):
+    kwargs = {"n_neighbors": 2} if algo is ERSAC else {}
+    model = algo("MlpPolicy", "Pendulum-v1", learning_starts=50, buffer_size=2000, seed=0, **kwargs)
+    model.learn(300, callback=[CSVLogCallback(str(tmp_path)), QBiasCallback(eval_freq=150, n_states=200)])
+    with open(tmp_path / "progress.csv", newline="") as file:
+        rows = [row for row in csv.DictReader(file) if row.get("bias/mean")]
+    assert [int(row["time/total_timesteps"]) for row in rows] == [150, 300]
+    for row in rows:
+        q, mc, bias = float(row["bias/q_mean"]), float(row["bias/mc_return_mean"]), float(row["bias/mean"])
+        assert bias == pytest.approx(q - mc, rel=1e-6, abs=1e-6)
+        assert int(row["bias/n_states"]) == 200 and int(row["bias/n_episodes"]) == 1  # Pendulum: 200-step episodes
+        assert -200 * 16.3 <= mc <= 0 if algo in (TD3, EMAC) else np.isfinite(mc)
+
+
+def test_callback_refuses_bad_input():
+    with pytest.raises(ValueError, match="positive integers"):
+        QBiasCallback(eval_freq=0)
+    from stable_baselines3 import PPO
+
+    with pytest.raises(ValueError, match="SAC- and TD3-family"):
+        measure_q_bias(PPO("MlpPolicy", "Pendulum-v1"), gym.make("Pendulum-v1"))

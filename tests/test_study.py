@@ -1,0 +1,127 @@
+"""The study runner and its report on a tiny real study (Pendulum-v1, a few hundred steps, rl-zoo3 subprocesses)."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from stable_baselines3.common.env_util import make_vec_env
+
+pytest.importorskip("rl_zoo3")
+
+from sb3_ersac.study.report import write_report  # noqa: E402
+from sb3_ersac.study.runner import mean_reward_scale, parse_seeds, parse_variant, plan, run_study  # noqa: E402
+from sb3_ersac.study.wrappers import ScaleReward  # noqa: E402
+
+TINY = {"n_timesteps": 400, "eval_freq": 200, "eval_episodes": 2, "bias_freq": 200}
+PARAMS = ["learning_starts:100", "buffer_size:2000"]
+CHILD_ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+def test_plan_is_seed_major_and_complete():
+    specs = plan(["sac-rscale", "sac", "ersac-eta0.5", "ersac-eta1"], ["Pendulum-v1"], [0, 1], **TINY)
+    labels = [spec.label for spec in specs]
+    # the control brings its ERSAC run first; eta 0.5 is Pendulum's default, so the ersac run is that point
+    assert labels == [
+        "ersac Pendulum-v1 seed 0",
+        "sac-rscale Pendulum-v1 seed 0",
+        "sac Pendulum-v1 seed 0",
+        "ersac-eta1 Pendulum-v1 seed 0",
+        "ersac Pendulum-v1 seed 1",
+        "sac-rscale Pendulum-v1 seed 1",
+        "sac Pendulum-v1 seed 1",
+        "ersac-eta1 Pendulum-v1 seed 1",
+    ]
+    assert specs[3].eta == 1.0 and specs[0].eta == 0.5 and specs[2].eta is None
+    defaults = plan(["ersac", "td3"], ["InvertedPendulum-v5", "Hopper-v5"], [0])
+    budgets = [(spec.n_timesteps, spec.eval_freq, spec.bias_freq) for spec in defaults]
+    assert budgets == [(20000, 100, 2000)] * 2 + [(100000, 1000, 10000)] * 2
+
+
+def test_bad_grid_input_is_refused():
+    with pytest.raises(ValueError, match="Unknown variant 'ppo'"):
+        parse_variant("ppo")
+    with pytest.raises(ValueError, match="Unknown variant 'ersac-etax'"):
+        plan(["ersac-etax"], ["Pendulum-v1"], [0])
+    assert parse_seeds(["0-2", "7"]) == [0, 1, 2, 7]
+
+
+def test_scale_reward_leaves_the_monitored_return_unscaled():
+    env = make_vec_env("Pendulum-v1", n_envs=1, seed=0, wrapper_class=ScaleReward, wrapper_kwargs={"scale": 2.5})
+    env.reset()
+    total = 0.0
+    for _ in range(200):
+        _, reward, done, info = env.step(np.zeros((1, 1), dtype=np.float32))
+        total += float(reward[0])
+    assert done[0]
+    assert info[0]["episode"]["r"] == pytest.approx(total / 2.5, rel=1e-5)
+    with pytest.raises(ValueError, match="positive finite number"):
+        ScaleReward(env.envs[0], scale=0.0)
+
+
+@pytest.fixture(scope="module")
+def tiny_study(tmp_path_factory):
+    study = tmp_path_factory.mktemp("study")
+    specs = plan(["ersac", "sac-rscale", "td3"], ["Pendulum-v1"], [0], **TINY)
+    assert run_study(specs, study, workers=2, extra_params=PARAMS, poll_s=0.2) == []
+    return study, specs
+
+
+def test_runs_finish_with_their_record(tiny_study):
+    study, specs = tiny_study
+    infos = {spec.variant: json.loads((spec.folder(study) / "run.json").read_text()) for spec in specs}
+    ersac, control = infos["ersac"], infos["sac-rscale"]
+    assert ersac["reward_scale"] == pytest.approx(mean_reward_scale(specs[0].folder(study) / "progress.csv"))
+    assert ersac["reward_scale"] > 1.0  # r^e = r + 0.5 r^p on Pendulum's negative rewards
+    assert control["control_scale"] == ersac["reward_scale"]
+    assert f"'scale': {ersac['reward_scale']!r}" in " ".join(control["command"])
+    for info in infos.values():
+        with np.load(next(study.glob(f"runs/{info['variant']}/Pendulum-v1/seed0/*/Pendulum-v1_1/evaluations.npz"))) as data:
+            assert list(data["timesteps"]) == [200, 400]
+            assert info["best_mean_reward"] == pytest.approx(data["results"].mean(axis=1).max())
+
+
+def test_finished_runs_are_skipped(tiny_study, capsys):
+    study, specs = tiny_study
+    stamps = [(spec.folder(study) / "run.json").stat().st_mtime_ns for spec in specs]
+    assert run_study(specs, study, workers=2, extra_params=PARAMS) == []
+    assert "3 already finished, 0 to train" in capsys.readouterr().out
+    assert [(spec.folder(study) / "run.json").stat().st_mtime_ns for spec in specs] == stamps
+
+
+def test_a_run_killed_half_way_is_redone(tmp_path):
+    command = [sys.executable, "-m", "sb3_ersac.study", "run", "--algos", "sac", "--envs", "Pendulum-v1", "--seeds", "0"]
+    command += ["-n", "1500", "--eval-freq", "500", "--eval-episodes", "1", "--bias-freq", "1500", "--workers", "1"]
+    command += ["--study-dir", str(tmp_path), "--params", *PARAMS]
+    run_dir = tmp_path / "runs" / "sac" / "Pendulum-v1" / "seed0"
+    runner = subprocess.Popen(command, env=CHILD_ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.time() + 120
+    while not (run_dir / "sac").exists():  # rl-zoo3 has started writing the run
+        assert runner.poll() is None and time.time() < deadline, runner.stdout.read() if runner.poll() is not None else ""
+        time.sleep(0.2)
+    runner.send_signal(signal.SIGTERM)
+    output = runner.communicate(timeout=60)[0]
+    assert runner.returncode != 0 and "unfinished runs will be redone" in output, output
+    assert run_dir.exists() and not (run_dir / "run.json").exists()
+    assert not (tmp_path / "runner.pid").exists()
+
+    redo = subprocess.run(command, env=CHILD_ENV, capture_output=True, text=True, timeout=300)
+    assert redo.returncode == 0, redo.stdout + redo.stderr
+    assert "redoing sac Pendulum-v1 seed 0" in redo.stdout
+    assert json.loads((run_dir / "run.json").read_text())["n_timesteps"] == 1500
+
+
+def test_report_of_a_tiny_real_study(tiny_study, tmp_path):
+    study, specs = tiny_study
+    written = {path.name for path in write_report(study, tmp_path)}
+    assert {"table.md", "table.csv", "aggregate.csv", "aggregate.png", "curves_Pendulum-v1.png"} <= written
+    assert {"curves_Pendulum-v1.csv", "qbias_Pendulum-v1.png", "qbias.csv"} <= written
+    table = (tmp_path / "table.md").read_text()
+    for spec in specs:
+        with np.load(next(spec.folder(study).glob("*/Pendulum-v1_1/evaluations.npz"))) as data:
+            best = data["results"].mean(axis=1).max()
+        assert f"{best:.1f} ± 0.0 (1 seed, 400 steps)" in table
