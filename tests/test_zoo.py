@@ -290,28 +290,3 @@ def test_every_packaged_config_builds_and_trains_on_its_tasks(algo, task, tmp_pa
     assert model.num_timesteps == 12 and model._n_updates > 0
     if algo == "ersac":
         assert model.eta == saved["eta"] and model.replay_buffer.memory.n_slots == 12
-
-
-# --------------------------------------------------------------------------- comparison table
-def test_comparison_script_aggregates_a_tiny_real_run(installed, tmp_path):
-    script = ROOT / "examples" / "paper_comparison.py"
-    args = [script, "--envs", "Pendulum-v1", "--algos", "ersac", "sac", "--seeds", "0", "1", "-n", "200"]
-    args += ["--eval-freq", "100", "--eval-episodes", "2", "--jobs", "2", "-f", "logs/paper", "--plot", "--quiet"]
-    result = python(args, tmp_path)
-    lines = [line for line in result.stdout.splitlines() if line.startswith("|")]
-    assert [cell.strip() for cell in lines[0].split("|")[1:-1]] == ["Task", "ERSAC", "SAC"]
-    row = lines[2].split("|")[1:-1]
-    assert row[0].strip() == "Pendulum-v1"
-    for algo, cell in zip(["ersac", "sac"], row[1:]):
-        best = []
-        for evaluations in sorted((tmp_path / "logs/paper" / algo).glob("Pendulum-v1_*/evaluations.npz")):
-            data = np.load(evaluations)
-            assert data["timesteps"].tolist() == [100, 200] and data["results"].shape == (2, 2)
-            best.append(data["results"].mean(axis=1).max())
-        assert len(best) == 2
-        assert cell.strip() == f"{np.mean(best):.1f} ± {np.std(best):.1f} (2)"
-    assert (tmp_path / "logs/paper/table.md").read_text().strip() == "\n".join(lines)
-    assert (tmp_path / "logs/paper/Pendulum-v1.png").stat().st_size > 1000
-    # Rerunning only aggregates: every seed already has results.
-    rerun = python(args, tmp_path)
-    assert "rl_zoo3.train" not in rerun.stdout and "\n".join(lines) in rerun.stdout

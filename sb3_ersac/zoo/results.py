@@ -1,4 +1,4 @@
-"""Run rl-zoo3 experiments and aggregate their ``evaluations.npz`` (used by ``examples/``).
+"""Run rl-zoo3 experiments and aggregate their ``evaluations.npz`` (used by ``examples/`` and ``sb3_ersac.study``).
 
 rl-zoo3 already does the logging: ``python -m rl_zoo3.train ... --eval-freq F --eval-episodes E``
 writes ``<log-folder>/<algo>/<env>_<id>/evaluations.npz`` (SB3's ``EvalCallback``: ``timesteps`` and
@@ -124,10 +124,6 @@ def find_runs(log_folder: str | os.PathLike, algo: str, env: str, finished_only:
             continue
         runs.append(Run(run_dir, algo, env, _run_seed(run_dir, env), timesteps, results.reshape(len(timesteps), -1)))
     return runs
-
-
-def completed_seeds(log_folder: str | os.PathLike, algo: str, env: str) -> set[int]:
-    return {run.seed for run in find_runs(log_folder, algo, env) if run.seed is not None}
 
 
 def summarize(runs: Sequence[Run]) -> tuple[float, float, int] | None:
