@@ -78,7 +78,17 @@ def best(rewards):
 
 def test_every_expected_file_is_written(study):
     _, out, written, _ = study
-    expected = {"table.md", "table.csv", "aggregate.csv", "aggregate.png", "qbias.csv", "eta_ablation.csv", "eta_ablation.png"}
+    expected = {
+        "table.md",
+        "table.csv",
+        "aggregate.csv",
+        "aggregate.png",
+        "qbias.csv",
+        "eta_ablation.csv",
+        "eta_ablation.png",
+        "runs.csv",
+        "summary.md",
+    }
     for env in ENVS:
         expected |= {f"curves_{env}.png", f"curves_{env}.csv", f"qbias_{env}.png"}
     assert sorted(path.name for path in written) == sorted(expected)

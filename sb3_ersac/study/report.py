@@ -401,6 +401,31 @@ def _write_eta_ablation(rows: list[dict], out_dir: Path) -> list[Path]:
     return [_save(figure, out_dir / "eta_ablation.png"), _write_csv(out_dir / "eta_ablation.csv", rows)]
 
 
+def run_rows(runs: list[StudyRun]) -> list[dict]:
+    """One row per finished run: the raw material of every table and figure."""
+    keys = ("variant", "env", "seed", "n_timesteps", "eta", "reward_scale", "control_scale", "wall_s", "finished")
+    return [{**{key: run.info.get(key) for key in keys}, "score": run.score} for run in runs]
+
+
+def _write_summary(runs: list[StudyRun], aggregate: list[dict], written: list[Path], out_dir: Path) -> Path:
+    """``summary.md``: the table, the pooled IQM and the figures in one page, with what the runs cost."""
+    lines = ["# Study summary", ""]
+    lines += [f"{len(runs)} finished runs; {sum(run.info.get('wall_s') or 0 for run in runs) / 3600:.1f} h of run wall time"]
+    lines += ["(summed over runs, which ran in parallel). Written by `python -m sb3_ersac.study report`.", ""]
+    lines += ["## Best mean evaluation reward (mean ± std over seeds)", "", (out_dir / "table.md").read_text(), ""]
+    lines += ["## IQM of min-max normalised scores, pooled over tasks (95% bootstrap CI)", ""]
+    lines += ["| variant | runs | IQM | 95% CI |", "|---|---|---|---|"]
+    for row in aggregate:
+        if row["task"] == "all":
+            interval = f"[{row['ci_low']:.2f}, {row['ci_high']:.2f}]"
+            lines.append(f"| {row['variant']} | {row['n_runs']} | {row['iqm']:.2f} | {interval} |")
+    lines += ["", "## Figures", ""]
+    lines += [f"![{path.stem}]({path.name})" for path in written if path.suffix == ".png"]
+    path = out_dir / "summary.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
 def write_report(
     study_dir: str | os.PathLike,
     out_dir: str | os.PathLike,
@@ -421,7 +446,8 @@ def write_report(
         rows = table_rows(main, variants)
         (out_dir / "table.md").write_text(format_table(rows, variants))
         written += [out_dir / "table.md", _write_csv(out_dir / "table.csv", rows)]
-        written += _write_aggregate(aggregate_rows(main, variants, bootstrap_samples, seed), out_dir)
+        aggregate = aggregate_rows(main, variants, bootstrap_samples, seed)
+        written += _write_aggregate(aggregate, out_dir)
         for env in _envs(main):
             written += _write_curves(curve_rows(main, variants, env), env, out_dir)
         bias = qbias_rows(main, variants)
@@ -430,6 +456,10 @@ def write_report(
     ablation = eta_ablation_rows(runs)
     if ablation:
         written += _write_eta_ablation(ablation, out_dir)
+    if runs:
+        written.append(_write_csv(out_dir / "runs.csv", run_rows(runs)))
+    if main:
+        written.append(_write_summary(runs, aggregate, written, out_dir))
     for path in written:
         print(f"wrote {path}")
     return written
