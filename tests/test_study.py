@@ -80,6 +80,7 @@ def test_runs_finish_with_their_record(tiny_study):
     assert control["control_scale"] == ersac["reward_scale"]
     assert f"'scale': {ersac['reward_scale']!r}" in " ".join(control["command"])
     for info in infos.values():
+        assert info["versions"]["stable-baselines3"] and info["versions"]["torch"] and "cores" in info["machine"]
         with np.load(next(study.glob(f"runs/{info['variant']}/Pendulum-v1/seed0/*/Pendulum-v1_1/evaluations.npz"))) as data:
             assert list(data["timesteps"]) == [200, 400]
             assert info["best_mean_reward"] == pytest.approx(data["results"].mean(axis=1).max())

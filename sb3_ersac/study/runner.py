@@ -22,8 +22,10 @@ from __future__ import annotations
 
 import csv
 import datetime
+import importlib.metadata
 import json
 import os
+import platform
 import shutil
 import signal
 import subprocess
@@ -220,12 +222,25 @@ def _write_run_info(spec: RunSpec, study_dir: Path, command: list[str], wall_s: 
         "best_mean_reward": evaluations[-1].best_mean_reward,
         "wall_s": round(wall_s, 1),
         "finished": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.platform()}",
+        "versions": _versions(),
         "command": command,
     }
     temporary = folder / "run.json.tmp"
     temporary.write_text(json.dumps(info, indent=2) + "\n")
     os.replace(temporary, folder / "run.json")
     return info
+
+
+def _versions() -> dict[str, str]:
+    """What a result depends on, as installed where the runner runs (its children use the same interpreter)."""
+    versions = {"python": platform.python_version()}
+    for package in ("sb3-ersac", "stable-baselines3", "rl-zoo3", "torch", "gymnasium", "mujoco", "box2d"):
+        try:
+            versions[package] = importlib.metadata.version(package)
+        except importlib.metadata.PackageNotFoundError:
+            versions[package] = "not installed"
+    return versions
 
 
 def _duration(seconds: float) -> str:
