@@ -14,7 +14,7 @@ from stable_baselines3.common.env_util import make_vec_env
 pytest.importorskip("rl_zoo3")
 
 from sb3_ersac.study.report import write_report  # noqa: E402
-from sb3_ersac.study.runner import mean_reward_scale, parse_seeds, parse_variant, plan, run_study  # noqa: E402
+from sb3_ersac.study.runner import _Lock, mean_reward_scale, parse_seeds, parse_variant, plan, run_study  # noqa: E402
 from sb3_ersac.study.wrappers import ScaleReward  # noqa: E402
 
 TINY = {"n_timesteps": 400, "eval_freq": 200, "eval_episodes": 2, "bias_freq": 200}
@@ -126,3 +126,39 @@ def test_report_of_a_tiny_real_study(tiny_study, tmp_path):
         with np.load(next(spec.folder(study).glob("*/Pendulum-v1_1/evaluations.npz"))) as data:
             best = data["results"].mean(axis=1).max()
         assert f"{best:.1f} ± 0.0 (1 seed, 400 steps)" in table
+
+
+def _processes_mentioning(text: str) -> list[int]:
+    found = []
+    for entry in os.listdir("/proc"):
+        try:
+            with open(f"/proc/{entry}/cmdline", "rb") as file:
+                if text.encode() in file.read():
+                    found.append(int(entry))
+        except (FileNotFoundError, ProcessLookupError, PermissionError, NotADirectoryError, ValueError):
+            continue
+    return found
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="children die with the runner on Linux only")
+def test_a_killed_runner_takes_its_runs_with_it(tmp_path):
+    command = [sys.executable, "-m", "sb3_ersac.study", "run", "--algos", "sac", "--envs", "Pendulum-v1", "--seeds", "0"]
+    command += ["-n", "5000", "--workers", "1", "--study-dir", str(tmp_path), "--params", *PARAMS]
+    runner = subprocess.Popen(command, env=CHILD_ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while not (tmp_path / "runs" / "sac" / "Pendulum-v1" / "seed0" / "sac").exists():
+        assert runner.poll() is None and time.time() < deadline
+        time.sleep(0.2)
+    assert len(_processes_mentioning(str(tmp_path))) == 2  # the runner and its rl-zoo3 child
+    runner.kill()
+    runner.wait()
+    while _processes_mentioning(str(tmp_path)):
+        assert time.time() < deadline + 30, "the rl-zoo3 child outlived its runner"
+        time.sleep(0.2)
+    # the stale lock of a dead runner does not block the next one, a live runner's does
+    assert (tmp_path / "runner.pid").read_text() == str(runner.pid)
+    with _Lock(tmp_path):
+        assert (tmp_path / "runner.pid").read_text() == str(os.getpid())
+    (tmp_path / "runner.pid").write_text(str(os.getppid()))
+    with pytest.raises(RuntimeError, match="Another runner"):
+        _Lock(tmp_path).__enter__()

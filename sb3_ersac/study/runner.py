@@ -21,6 +21,7 @@ counted. Variants are the five algorithms plus two kinds of derived runs:
 from __future__ import annotations
 
 import csv
+import ctypes
 import datetime
 import importlib.metadata
 import json
@@ -29,6 +30,7 @@ import platform
 import shutil
 import signal
 import subprocess
+import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -262,13 +264,21 @@ class _Lock:
             pid = int(self.path.read_text().strip() or 0)
             if pid and pid != os.getpid() and _alive(pid):
                 raise RuntimeError(
-                    f"Another runner (pid {pid}) is working on {self.path.parent}; stop it first or use another --study-dir."
+                    f"Another runner (pid {pid}) is working on {self.path.parent}; stop it first, use another --study-dir,"
+                    " or delete runner.pid if no runner is running."
                 )
         self.path.write_text(str(os.getpid()))
         return self
 
     def __exit__(self, *exc) -> None:
         self.path.unlink(missing_ok=True)
+
+
+def _die_with_parent() -> None:
+    """Linux: a child gets SIGTERM when the runner dies, even by SIGKILL. An orphan would go on writing into
+    the folder that the next runner deletes and trains again."""
+    if sys.platform.startswith("linux"):
+        ctypes.CDLL(None).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
 
 
 def _alive(pid: int) -> bool:
@@ -334,7 +344,9 @@ def run_study(
                         failed.append(spec)
                         continue
                     log = open(folder / "train.log", "w")
-                    process = subprocess.Popen(command, env=environment, stdout=log, stderr=subprocess.STDOUT)
+                    process = subprocess.Popen(
+                        command, env=environment, stdout=log, stderr=subprocess.STDOUT, preexec_fn=_die_with_parent
+                    )
                     log.close()
                     running[spec] = (process, time.time(), command)
                     print(f"started {spec.label} ({spec.n_timesteps} steps)", flush=True)
