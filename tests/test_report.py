@@ -88,6 +88,7 @@ def test_every_expected_file_is_written(study):
         "eta_ablation.png",
         "runs.csv",
         "summary.md",
+        "table_curve_mean.md",
     }
     for env in ENVS:
         expected |= {f"curves_{env}.png", f"curves_{env}.csv", f"qbias_{env}.png"}
@@ -116,6 +117,10 @@ def test_table_numbers_equal_numpy_on_the_npz_files(study):
         assert int(row["n_seeds"]) == len(seeds) and row["n_timesteps"] == "2000"
         np.testing.assert_allclose([float(value) for value in row["values"].split()], scores)
         np.testing.assert_allclose([float(row["mean"]), float(row["std"])], [scores.mean(), scores.std()])
+        curve_means = np.array([results[row["env"], row["variant"], seed].mean() for seed in seeds])
+        np.testing.assert_allclose(
+            [float(row["curve_mean"]), float(row["curve_std"])], [curve_means.mean(), curve_means.std()]
+        )
         assert f"{scores.mean():.1f} ± {scores.std():.1f} ({len(seeds)} seeds, 2k steps)" in table
     assert table.splitlines()[0] == "| Task | ersac | sac-rscale |"
 

@@ -120,7 +120,14 @@ def test_report_of_a_tiny_real_study(tiny_study, tmp_path):
     study, specs = tiny_study
     written = {path.name for path in write_report(study, tmp_path)}
     assert {"table.md", "table.csv", "aggregate.csv", "aggregate.png", "curves_Pendulum-v1.png"} <= written
-    assert {"curves_Pendulum-v1.csv", "qbias_Pendulum-v1.png", "qbias.csv", "runs.csv", "summary.md"} <= written
+    assert {
+        "curves_Pendulum-v1.csv",
+        "qbias_Pendulum-v1.png",
+        "qbias.csv",
+        "runs.csv",
+        "summary.md",
+        "table_curve_mean.md",
+    } <= written
     table = (tmp_path / "table.md").read_text()
     for spec in specs:
         with np.load(next(spec.folder(study).glob("*/Pendulum-v1_1/evaluations.npz"))) as data:

@@ -98,6 +98,9 @@ def table_rows(runs: list[StudyRun], variants: list[str]) -> list[dict]:
             if not cell:
                 continue
             scores = np.array([run.score for run in cell])
+            # Where every run reaches the task's ceiling, the best score cannot rank them; the mean over the
+            # whole evaluation curve (area under it) also counts how soon they got there.
+            curve_means = np.array([run.evaluations.mean_curve.mean() for run in cell])
             steps = sorted({run.n_timesteps for run in cell})
             rows.append(
                 {
@@ -109,13 +112,17 @@ def table_rows(runs: list[StudyRun], variants: list[str]) -> list[dict]:
                     "std": float(scores.std()),
                     "seeds": " ".join(str(run.seed) for run in cell),
                     "values": " ".join(str(float(score)) for score in scores),
+                    "curve_mean": float(curve_means.mean()),
+                    "curve_std": float(curve_means.std()),
                 }
             )
     return rows
 
 
-def format_table(rows: list[dict], variants: list[str]) -> str:
-    """Markdown of :func:`table_rows`: one row per task, one column per variant, ``–`` where no run finished."""
+def format_table(rows: list[dict], variants: list[str], statistic: str = "") -> str:
+    """Markdown of :func:`table_rows`: one row per task, one column per variant, ``–`` where no run finished.
+
+    ``statistic``: ``""`` for the best mean evaluation reward, ``"curve_"`` for the mean over the curve."""
     cells = {(row["env"], row["variant"]): row for row in rows}
     lines = ["| Task | " + " | ".join(variants) + " |", "|---" * (len(variants) + 1) + "|"]
     for env in sorted({row["env"] for row in rows}):
@@ -127,7 +134,7 @@ def format_table(rows: list[dict], variants: list[str]) -> str:
                 continue
             steps = "-".join(_short_steps(int(n)) for n in row["n_timesteps"].split("-"))
             seeds = f"{row['n_seeds']} seed{'s' if row['n_seeds'] > 1 else ''}"
-            line.append(f"{row['mean']:.1f} ± {row['std']:.1f} ({seeds}, {steps} steps)")
+            line.append(f"{row[statistic + 'mean']:.1f} ± {row[statistic + 'std']:.1f} ({seeds}, {steps} steps)")
         lines.append("| " + " | ".join(line) + " |")
     return "\n".join(lines) + "\n"
 
@@ -413,6 +420,8 @@ def _write_summary(runs: list[StudyRun], aggregate: list[dict], written: list[Pa
     lines += [f"{len(runs)} finished runs; {sum(run.info.get('wall_s') or 0 for run in runs) / 3600:.1f} h of run wall time"]
     lines += ["(summed over runs, which ran in parallel). Written by `python -m sb3_ersac.study report`.", ""]
     lines += ["## Best mean evaluation reward (mean ± std over seeds)", "", (out_dir / "table.md").read_text(), ""]
+    lines += ["## Mean evaluation reward over the whole curve (mean ± std over seeds)", ""]
+    lines += [(out_dir / "table_curve_mean.md").read_text(), ""]
     lines += ["## IQM of min-max normalised scores, pooled over tasks (95% bootstrap CI)", ""]
     lines += ["| variant | runs | IQM | 95% CI |", "|---|---|---|---|"]
     for row in aggregate:
@@ -445,7 +454,8 @@ def write_report(
     if main:
         rows = table_rows(main, variants)
         (out_dir / "table.md").write_text(format_table(rows, variants))
-        written += [out_dir / "table.md", _write_csv(out_dir / "table.csv", rows)]
+        (out_dir / "table_curve_mean.md").write_text(format_table(rows, variants, "curve_"))
+        written += [out_dir / "table.md", out_dir / "table_curve_mean.md", _write_csv(out_dir / "table.csv", rows)]
         aggregate = aggregate_rows(main, variants, bootstrap_samples, seed)
         written += _write_aggregate(aggregate, out_dir)
         for env in _envs(main):
