@@ -6,6 +6,7 @@ Both work with any of ERSAC, EMAC and SB3's SAC, TD3 and DDPG, and can be given 
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 import os
 from dataclasses import dataclass
@@ -239,3 +240,12 @@ class CSVLogCallback(BaseCallback):
             self.model.logger.output_formats.remove(self._output)
             self._output.close()
             self._output = None
+
+
+def read_csv_log(progress_csv: str | os.PathLike, columns: tuple[str, ...]) -> list[dict[str, str]]:
+    """The rows of a ``progress.csv`` (as :class:`CSVLogCallback` writes it) that have a value in every one of
+    ``columns``: SB3 leaves a cell empty where a dump did not record that key. No file: no rows."""
+    if not os.path.isfile(progress_csv):
+        return []
+    with open(progress_csv, newline="") as file:
+        return [row for row in csv.DictReader(file) if all(row.get(column) for column in columns)]

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sb3_ersac.common.callbacks import read_csv_log
 from sb3_ersac.zoo.results import Run, find_runs
 
 # Table 1's columns, in this order; the other variants (ablations) only appear in their own figures.
@@ -225,10 +226,7 @@ def curve_rows(runs: list[StudyRun], variants: list[str], env: str) -> list[dict
 def read_bias(progress_csv: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """(``time/total_timesteps``, ``bias/mean``, ``bias/normalized``) of the rows of an SB3 ``progress.csv`` that have a
     bias value (SB3 leaves the other cells empty); ``bias/normalized`` is NaN where absent. None without any."""
-    if not Path(progress_csv).is_file():
-        return None
-    with open(progress_csv, newline="") as file:
-        rows = [row for row in csv.DictReader(file) if row.get("bias/mean") and row.get("time/total_timesteps")]
+    rows = read_csv_log(progress_csv, ("bias/mean", "time/total_timesteps"))
     if not rows:
         return None
     timesteps = np.array([int(float(row["time/total_timesteps"])) for row in rows])

@@ -20,7 +20,6 @@ counted. Variants are the five algorithms plus two kinds of derived runs:
 
 from __future__ import annotations
 
-import csv
 import ctypes
 import datetime
 import importlib.metadata
@@ -38,6 +37,7 @@ from pathlib import Path
 
 import yaml
 
+from sb3_ersac.common.callbacks import read_csv_log
 from sb3_ersac.zoo import hyperparams_path
 from sb3_ersac.zoo.results import find_runs, train_command
 
@@ -166,10 +166,7 @@ def plan(
 def mean_reward_scale(progress_csv: Path) -> float | None:
     """Mean of the ``ersac/reward_scale`` rows of a run's log: each row is the mean over the updates since
     the previous row, and rows come at a steady interval, so their mean is the run's average factor."""
-    if not progress_csv.is_file():
-        return None
-    with open(progress_csv, newline="") as file:
-        values = [float(row["ersac/reward_scale"]) for row in csv.DictReader(file) if row.get("ersac/reward_scale")]
+    values = [float(row["ersac/reward_scale"]) for row in read_csv_log(progress_csv, ("ersac/reward_scale",))]
     return sum(values) / len(values) if values else None
 
 
