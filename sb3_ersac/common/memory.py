@@ -161,16 +161,20 @@ class EpisodicMemory:
         self.episode[row, columns] = self.open_episode[columns].to(self.device)
         self.step[row, columns] = self.open_step[columns].to(self.device)
         self.episode_return[row, columns] = float("nan")
+        written = th.arange(row * self.n_columns, row * self.n_columns + observations.shape[0], device=self.device)
+        overwrote = row < self.n_rows_written
+        # The lists that hold an overwritten slot are found from its old key, so keep it until the cache is updated.
+        old_keys = None
+        if overwrote and not self._cache_deferred:
+            old_keys = {key: self._key_table(key)[written].clone() for key in self.cached_keys}
         self.state_keys[row, columns] = self.state_key(observations)
         self.state_action_keys[row, columns] = self.state_action_key(observations, actions)
-        written = th.arange(row * self.n_columns, row * self.n_columns + observations.shape[0], device=self.device)
         for key in ("state", "state_action"):
             new_keys = self._key_table(key)[written]
             self.key_norms[key][written] = (new_keys * new_keys).sum(1)
-        overwrote = row < self.n_rows_written
         self.n_rows_written = max(self.n_rows_written, row + 1)
         if not self._cache_deferred:
-            self._update_neighbor_cache(row, observations.shape[0], overwrote)
+            self._update_neighbor_cache(row, observations.shape[0], old_keys)
 
         self.open_step[columns] += 1
         for column in th.nonzero(episode_ends.cpu(), as_tuple=False).flatten().tolist():
@@ -276,12 +280,13 @@ class EpisodicMemory:
     def slot_neighbors(self, slots: th.Tensor, key: KeyName) -> Neighbors:
         """The K nearest of stored slots (flat indices), excluding each slot and its episode's
         later slots: read from the cache where the key is cached, else searched."""
-        queries = self._key_table(key)[slots]
         if key in self.cached_keys:
+            # Lists are kept sorted, with the exact distances that a search would compute.
             index = self.cache_index[key][slots, : self.n_neighbors]
-            return self._with_exact_distances(queries, key, index, index >= 0)
+            distance = self.cache_distance[key][slots, : self.n_neighbors]
+            return Neighbors(index=index.clamp_min(0), distance=distance, valid=index >= 0)
         episode, step = self.slot_meta(slots)
-        return self.nearest(queries, key, self.n_neighbors, episode, step)
+        return self.nearest(self._key_table(key)[slots], key, self.n_neighbors, episode, step)
 
     def successor_neighbors(
         self, slots: th.Tensor, next_observations: th.Tensor, needed: th.Tensor | None = None
@@ -312,25 +317,30 @@ class EpisodicMemory:
             neighbors.valid[missing] = searched.valid
         return neighbors
 
-    def _update_neighbor_cache(self, row: int, n_written: int, overwrote: bool) -> None:
+    def _update_neighbor_cache(self, row: int, n_written: int, old_keys: dict[KeyName, th.Tensor] | None) -> None:
         """Keep every cached list exact after writing ``n_written`` slots of ``row``.
 
-        Overwritten slots leave the lists that held them (a list left with fewer than K is
-        searched again). Each new slot gets its own list from one pass over the stored keys
-        (it has no later slot yet, so only itself is excluded), and enters the lists whose bound
-        it beats, except those of its own episode's earlier slots (it is their future).
+        Overwritten slots (whose keys were ``old_keys``) leave the lists that held them (a list
+        left with fewer than K is searched again). Each new slot gets its own list from one pass
+        over the stored keys (it has no later slot yet, so only itself is excluded), and enters
+        the lists whose bound it beats, except those of its own episode's earlier slots (it is
+        their future). The same pass finds the lists that held the overwritten slots.
         """
         k, n = self.n_neighbors, self.n_slots
         length = k + _CACHE_SLACK
         new = th.arange(row * self.n_columns, row * self.n_columns + n_written, device=self.device)
         episode = self.episode.view(-1)[:n]
         for key in self.cached_keys:
-            if overwrote:
-                self._drop_from_lists(key, new, n)
             keys = self.keys(key)
             queries = keys[new]
             norms = self.key_norms[key][:n]
-            dots = queries @ keys.T  # (n_written, n)
+            if old_keys is None:
+                dots = queries @ keys.T  # (n_written, n)
+            else:
+                old = old_keys[key]
+                both = th.cat([old, queries]) @ keys.T
+                self._drop_from_lists(key, new, old, both[:n_written], n)
+                dots = both[n_written:]
 
             n_keep = min(length + 1 + _RERANK_MARGIN, n)
             shortlist = th.topk(norms.unsqueeze(0) - 2 * dots, n_keep, dim=1, largest=False).indices
@@ -386,14 +396,21 @@ class EpisodicMemory:
         bound = self.cache_bound[key][rows]
         self.cache_threshold[key][rows] = 0.5 * ((1 - 1e-5) * self.key_norms[key][rows] - bound.square()) - 1e-12
 
-    def _drop_from_lists(self, key: KeyName, slots: th.Tensor, n: int) -> None:
-        """Remove overwritten ``slots`` from every list; search again where fewer than K remain."""
+    def _drop_from_lists(self, key: KeyName, slots: th.Tensor, old_keys: th.Tensor, old_dots: th.Tensor, n: int) -> None:
+        """Remove overwritten ``slots`` (their keys were ``old_keys``, with ``old_dots`` their dot
+        products with the stored keys) from every list; search again where fewer than K remain."""
         index, distance, bound = self.cache_index[key], self.cache_distance[key], self.cache_bound[key]
-        held = index[:n] == slots[0] if slots.numel() == 1 else (index[:n].unsqueeze(-1) == slots).any(-1)  # (n, length)
-        rows = th.nonzero(held.any(1)).squeeze(1)
+        # Listed entries are never farther than their list's bound, so only lists whose bound the old
+        # key is within can hold it: the insertion test, applied to the old key, with the same margin.
+        old_norms = (old_keys * old_keys).sum(1)
+        within = old_dots >= self.cache_threshold[key][:n].unsqueeze(0) + 0.5 * (1 - 1e-5) * old_norms.unsqueeze(1)
+        rows = th.nonzero(within.any(0) if within.shape[0] > 1 else within[0]).squeeze(1)
+        held = (index[rows].unsqueeze(-1) == slots).any(-1)  # (rows, length)
+        hit = held.any(1)
+        rows, held = rows[hit], held[hit]
         if rows.numel() == 0:
             return
-        keep = ~held[rows]
+        keep = ~held
         # Stable sort on "dropped" moves the kept entries forward in their distance order.
         order = th.sort((~keep).to(th.uint8), dim=1, stable=True).indices
         index[rows] = th.gather(index[rows].masked_fill(~keep, -1), 1, order)

@@ -50,12 +50,12 @@ class PastStateExtractor(BaseFeaturesExtractor):
 
     def forward(self, observations: th.Tensor) -> th.Tensor:
         state, steps, mask, weights = self.layout.unpack(observations)
-        batch = state.shape[0]
-        encoded = self.step_encoder(steps).reshape(batch, -1, self.step_encoder[-2].out_features)  # (B, K*d, F)
+        encoded = self.step_encoder(steps)  # (B, K, d, F)
         step_mask = mask.to(state.dtype)
-        # masked mean over the d steps, then the weighted sum over the K neighbours, as one product
+        # masked mean over the d steps, then the weighted sum over the K neighbours, as one weighted
+        # sum (a product and a sum cost less than a batch of tiny matrix products, backward included)
         coefficient = step_mask * (weights / step_mask.sum(2).clamp_min(1.0)).unsqueeze(-1)  # (B, K, d)
-        past = th.bmm(coefficient.reshape(batch, 1, -1), encoded).squeeze(1)  # (B, F); 0 with no valid neighbour
+        past = (encoded * coefficient.unsqueeze(-1)).sum((1, 2))  # (B, F); 0 with no valid neighbour
         return th.cat([state, past], dim=1)
 
 
