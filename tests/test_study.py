@@ -6,6 +6,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,6 +14,7 @@ from stable_baselines3.common.env_util import make_vec_env
 
 pytest.importorskip("rl_zoo3")
 
+import sb3_ersac  # noqa: E402
 from sb3_ersac.study.report import write_report  # noqa: E402
 from sb3_ersac.study.runner import _Lock, mean_reward_scale, parse_seeds, parse_variant, plan, run_study  # noqa: E402
 from sb3_ersac.study.wrappers import ScaleReward  # noqa: E402
@@ -81,6 +83,9 @@ def test_runs_finish_with_their_record(tiny_study):
     assert f"'scale': {ersac['reward_scale']!r}" in " ".join(control["command"])
     for info in infos.values():
         assert info["versions"]["stable-baselines3"] and info["versions"]["torch"] and "cores" in info["machine"]
+        # the children train with the sb3_ersac the tests import, and the record names it
+        assert Path(info["code"]["root"]) == Path(sb3_ersac.__file__).resolve().parents[1]
+        assert info["code"]["commit"] is None or len(info["code"]["commit"]) == 40
         with np.load(next(study.glob(f"runs/{info['variant']}/Pendulum-v1/seed0/*/Pendulum-v1_1/evaluations.npz"))) as data:
             assert list(data["timesteps"]) == [200, 400]
             assert info["best_mean_reward"] == pytest.approx(data["results"].mean(axis=1).max())

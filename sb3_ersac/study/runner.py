@@ -42,6 +42,7 @@ from sb3_ersac.zoo import hyperparams_path
 from sb3_ersac.zoo.results import find_runs, train_command
 
 ALGORITHMS = ("ersac", "sac", "td3", "ddpg", "emac")
+CODE_ROOT = Path(__file__).resolve().parents[2]  # the folder that holds the sb3_ersac package
 CONTROL = "sac-rscale"
 ETA_PREFIX = "ersac-eta"
 
@@ -223,12 +224,28 @@ def _write_run_info(spec: RunSpec, study_dir: Path, command: list[str], wall_s: 
         "finished": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.platform()}",
         "versions": _versions(),
+        "code": _code_version(),
         "command": command,
     }
     temporary = folder / "run.json.tmp"
     temporary.write_text(json.dumps(info, indent=2) + "\n")
     os.replace(temporary, folder / "run.json")
     return info
+
+
+def _code_version() -> dict[str, str | bool | None]:
+    """Where the children's sb3_ersac lives, its git commit and whether its code differs from it."""
+
+    def git(*args: str) -> str | None:
+        try:
+            done = subprocess.run(["git", *args], cwd=CODE_ROOT, capture_output=True, text=True, timeout=30)
+        except (OSError, subprocess.TimeoutExpired):
+            return None
+        return done.stdout.strip() if done.returncode == 0 else None
+
+    commit = git("rev-parse", "HEAD")
+    changes = git("status", "--porcelain", "--", "sb3_ersac", "hyperparams") if commit else None
+    return {"root": str(CODE_ROOT), "commit": commit, "modified": bool(changes) if changes is not None else None}
 
 
 def _versions() -> dict[str, str]:
@@ -299,7 +316,8 @@ def run_study(
 
     Half-finished folders are deleted first. On SIGINT/SIGTERM the running children are stopped and their
     folders left unfinished, to be redone by the next call."""
-    study_dir = Path(study_dir)
+    # Absolute, because the children run from the code root (below).
+    study_dir = Path(study_dir).resolve()
     workers = workers or os.cpu_count() or 1
     environment = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     with _Lock(study_dir):
@@ -341,8 +359,15 @@ def run_study(
                         failed.append(spec)
                         continue
                     log = open(folder / "train.log", "w")
+                    # `python -m` puts the working directory first on sys.path: run from the code root, so
+                    # every child trains with the sb3_ersac this runner imported (and run.json names it).
                     process = subprocess.Popen(
-                        command, env=environment, stdout=log, stderr=subprocess.STDOUT, preexec_fn=_die_with_parent
+                        command,
+                        env=environment,
+                        cwd=CODE_ROOT,
+                        stdout=log,
+                        stderr=subprocess.STDOUT,
+                        preexec_fn=_die_with_parent,
                     )
                     log.close()
                     running[spec] = (process, time.time(), command)
