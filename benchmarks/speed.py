@@ -66,13 +66,40 @@ class _null:
         return False
 
 
-def time_sampling(model, batch_size: int, repeats: int = 100) -> float:
-    """Milliseconds per ``sample(batch_size)`` of the model's buffer."""
-    model.replay_buffer.sample(batch_size)
-    start = time.perf_counter()
-    for _ in range(repeats):
-        model.replay_buffer.sample(batch_size)
-    return (time.perf_counter() - start) / repeats * 1e3
+def time_parts(models: dict, batch_size: int, repeats: int = 100, rounds: int = 3) -> dict[str, float]:
+    """Milliseconds per call of what one env step costs each model, after the timed run: acting on one
+    observation, storing one transition, sampling a batch, and one gradient step less its sampling.
+    Models alternate within each round; the figure is the median over rounds."""
+    times: dict[str, list[float]] = {}
+
+    def timed(name: str, call, n: int = repeats) -> None:
+        start = time.perf_counter()
+        for i in range(n):
+            call(i)
+        times.setdefault(name, []).append((time.perf_counter() - start) / n * 1e3)
+
+    for _ in range(rounds):
+        for name, model in models.items():
+            buffer = model.replay_buffer
+            rows = np.random.default_rng(0).integers(0, buffer.size(), size=repeats)
+
+            def store(i: int, buffer=buffer, rows=rows) -> None:
+                row = rows[i]
+                infos = [{"TimeLimit.truncated": bool(buffer.timeouts[row, 0])}]
+                buffer.add(
+                    buffer.observations[row], buffer.next_observations[row], buffer.actions[row],
+                    buffer.rewards[row], buffer.dones[row], infos,
+                )  # fmt: skip
+
+            observations = buffer.observations[rows]
+            timed(f"{name}_act_ms", lambda i, model=model, observations=observations: model.predict(observations[i]))
+            timed(f"{name}_store_ms", store)
+            timed(f"{name}_sample_ms", lambda i, buffer=buffer: buffer.sample(batch_size))
+            timed(f"{name}_train_step_ms", lambda i, model=model: model.train(gradient_steps=1, batch_size=batch_size))
+    parts = {name: float(np.median(values)) for name, values in times.items()}
+    for name in models:
+        parts[f"{name}_update_ms"] = parts.pop(f"{name}_train_step_ms") - parts[f"{name}_sample_ms"]
+    return parts
 
 
 def train_benchmark(args: argparse.Namespace) -> dict:
@@ -100,7 +127,7 @@ def train_benchmark(args: argparse.Namespace) -> dict:
             model.learn(args.chunk, reset_num_timesteps=False)
             seconds[name] += time.perf_counter() - start
     steps = max(1, args.steps // args.chunk) * args.chunk
-    sample_ms = {name: time_sampling(model, args.batch_size) for name, model in models.items()}
+    parts = time_parts(models, args.batch_size)
     memory = models["ersac"].replay_buffer.memory
     memory_bytes = sum(t.numel() * t.element_size() for t in vars(memory).values() if isinstance(t, th.Tensor))
     memory_bytes += sum(t.numel() * t.element_size() for d in vars(memory).values() if isinstance(d, dict) for t in d.values())
@@ -117,12 +144,11 @@ def train_benchmark(args: argparse.Namespace) -> dict:
         "sac_steps_per_s": steps / seconds["sac"],
         "ersac_steps_per_s": steps / seconds["ersac"],
         "ratio": seconds["ersac"] / seconds["sac"],
-        "sac_sample_ms": sample_ms["sac"],
-        "ersac_sample_ms": sample_ms["ersac"],
-        "retrieval_ms_per_update": sample_ms["ersac"] - sample_ms["sac"],
+        "retrieval_ms_per_update": parts["ersac_sample_ms"] - parts["sac_sample_ms"],
         "ersac_prefill_s": fill_seconds["ersac"],
         "memory_mb": memory_bytes / 2**20,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        **parts,
     }
     return result
 
@@ -213,6 +239,12 @@ def main() -> None:
     print(f"SAC   {result['sac_steps_per_s']:.1f} env steps/s   sample {result['sac_sample_ms']:.2f} ms")
     print(f"ERSAC {result['ersac_steps_per_s']:.1f} env steps/s   sample {result['ersac_sample_ms']:.2f} ms")
     print(f"ratio ERSAC/SAC time per env step: {result['ratio']:.3f}")
+    print("ms per call          act   store  sample  gradient step (less sampling)")
+    for name in ("sac", "ersac"):
+        print(
+            f"  {name:<6} {result[f'{name}_act_ms']:>13.2f} {result[f'{name}_store_ms']:>7.2f} "
+            f"{result[f'{name}_sample_ms']:>7.2f} {result[f'{name}_update_ms']:>8.2f}"
+        )
     print(
         f"retrieval per update: {result['retrieval_ms_per_update']:.2f} ms; memory {result['memory_mb']:.1f} MB; "
         f"peak RSS {result['peak_rss_mb']:.0f} MB; ERSAC prefill {result['ersac_prefill_s']:.1f} s"

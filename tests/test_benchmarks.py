@@ -1,0 +1,32 @@
+"""The speed benchmark runs end to end on a real task and reports what docs/performance.md quotes.
+
+A tiny budget: this checks the script, not the speed (timings belong in the benchmark's own runs)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+SPEED = Path(__file__).resolve().parents[1] / "benchmarks" / "speed.py"
+
+
+def run_speed(*args: str) -> dict:
+    done = subprocess.run([sys.executable, str(SPEED), *args, "--json"], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def test_training_benchmark_reports_both_agents_and_their_ratio():
+    result = run_speed("--env", "Pendulum-v1", "--fill", "600", "--buffer-size", "500", "--steps", "40", "--chunk", "20")
+    assert result["stored_transitions"] == 500  # the ring wrapped: the timed writes overwrite
+    assert result["ratio"] == pytest.approx(result["sac_steps_per_s"] / result["ersac_steps_per_s"])
+    for name in ("sac", "ersac"):
+        for part in ("act", "store", "sample", "update"):
+            assert result[f"{name}_{part}_ms"] > 0
+
+
+def test_retrieval_benchmark_reports_each_size():
+    result = run_speed("--retrieval-only", "--sizes", "300", "600")
+    assert set(result["sizes"]) == {"300", "600"}
