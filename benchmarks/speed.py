@@ -9,6 +9,8 @@ Both agents get the same settings (paper Table 2: batch 256, 256-256 networks, l
 ent_coef auto_0.1) and the same pre-filled buffer (random-action transitions of the task), so
 the memory is as full as late in training. Then they train in alternating chunks of env steps,
 so that machine drift hits both alike; the figure is env steps per second over all chunks.
+After the timed chunks it prices the parts of one env step for each agent (acting, storing the
+transition, sampling a batch, the gradient step less its sampling), alternating the agents.
 """
 
 from __future__ import annotations

@@ -99,6 +99,13 @@ def test_finished_runs_are_skipped(tiny_study, capsys):
     assert [(spec.folder(study) / "run.json").stat().st_mtime_ns for spec in specs] == stamps
 
 
+def test_finished_runs_with_other_settings_are_refused(tiny_study):
+    study, _ = tiny_study
+    other = plan(["td3"], ["Pendulum-v1"], [0], **{**TINY, "eval_freq": 100})
+    with pytest.raises(ValueError, match=r"trained with eval_freq=200 \(asked: 100\)"):
+        run_study(other, study, workers=1, extra_params=PARAMS)
+
+
 def test_a_run_killed_half_way_is_redone(tmp_path):
     command = [sys.executable, "-m", "sb3_ersac.study", "run", "--algos", "sac", "--envs", "Pendulum-v1", "--seeds", "0"]
     command += ["-n", "1500", "--eval-freq", "500", "--eval-episodes", "1", "--bias-freq", "1500", "--workers", "1"]

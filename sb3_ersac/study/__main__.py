@@ -86,6 +86,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt as stopped:
         print(stopped or "stopped; unfinished runs will be redone next time", flush=True)
         return 130
+    except (ValueError, RuntimeError) as error:  # another runner holds the study; a run with other settings
+        print(f"error: {error}", file=sys.stderr)
+        return 2
     if failed:
         print("failed: " + ", ".join(spec.label for spec in failed))
         return 1

@@ -295,6 +295,24 @@ def _die_with_parent() -> None:
         ctypes.CDLL(None).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
 
 
+RUN_SETTINGS = ("n_timesteps", "eval_freq", "eval_episodes", "bias_freq")
+
+
+def check_same_settings(spec: RunSpec, study_dir: Path) -> None:
+    """Refuse to count a finished run that was trained with other settings than the ones asked for."""
+    recorded = read_run_info(spec, study_dir)
+    differ = [
+        f"{name}={recorded.get(name)} (asked: {getattr(spec, name)})"
+        for name in RUN_SETTINGS
+        if recorded.get(name) != getattr(spec, name)
+    ]
+    if differ:
+        raise ValueError(
+            f"{spec.label} in {study_dir} was trained with {', '.join(differ)}: resume this study with the settings "
+            "it was started with (see its run.json files), or use another --study-dir."
+        )
+
+
 def _alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
@@ -322,6 +340,9 @@ def run_study(
     environment = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     with _Lock(study_dir):
         todo = [spec for spec in specs if not is_finished(spec, study_dir)]
+        for spec in specs:
+            if spec not in todo:
+                check_same_settings(spec, study_dir)
         total, skipped = len(specs), len(specs) - len(todo)
         print(
             f"study {study_dir}: {total} runs, {skipped} already finished, {len(todo)} to train, {workers} workers", flush=True
