@@ -359,8 +359,7 @@ class EpisodicMemory:
             self.cache_bound[key][new] = exact[:, length] if n_keep > length else math.inf
             self._refresh_threshold(key, new)
 
-            rhs = self.cache_threshold[key][:n].unsqueeze(0) + 0.5 * (1 - 1e-5) * norms[new].unsqueeze(1)
-            candidate = dots >= rhs
+            candidate = self._within_bounds(key, dots, norms[new], n)
             for j in range(n_written):
                 rows = th.nonzero(candidate[j]).squeeze(1)
                 # not its own episode's earlier slots (it is their future), nor this row's new slots
@@ -392,6 +391,11 @@ class EpisodicMemory:
                 self.cache_bound[key][rows] = found.distance[:, length]
                 self._refresh_threshold(key, rows)
 
+    def _within_bounds(self, key: KeyName, dots: th.Tensor, query_norms: th.Tensor, n: int) -> th.Tensor:
+        """``(queries, n)``: whether each query key may lie within each list's bound, from the queries'
+        dot products with the stored keys and their squared norms (a superset: see cache_threshold)."""
+        return dots >= self.cache_threshold[key][:n].unsqueeze(0) + 0.5 * (1 - 1e-5) * query_norms.unsqueeze(1)
+
     def _refresh_threshold(self, key: KeyName, rows: th.Tensor) -> None:
         bound = self.cache_bound[key][rows]
         self.cache_threshold[key][rows] = 0.5 * ((1 - 1e-5) * self.key_norms[key][rows] - bound.square()) - 1e-12
@@ -402,8 +406,7 @@ class EpisodicMemory:
         index, distance, bound = self.cache_index[key], self.cache_distance[key], self.cache_bound[key]
         # Listed entries are never farther than their list's bound, so only lists whose bound the old
         # key is within can hold it: the insertion test, applied to the old key, with the same margin.
-        old_norms = (old_keys * old_keys).sum(1)
-        within = old_dots >= self.cache_threshold[key][:n].unsqueeze(0) + 0.5 * (1 - 1e-5) * old_norms.unsqueeze(1)
+        within = self._within_bounds(key, old_dots, (old_keys * old_keys).sum(1), n)
         rows = th.nonzero(within.any(0) if within.shape[0] > 1 else within[0]).squeeze(1)
         held = (index[rows].unsqueeze(-1) == slots).any(-1)  # (rows, length)
         hit = held.any(1)
