@@ -202,7 +202,7 @@ def _train_command(spec: RunSpec, study_dir: Path, extra_params: Sequence[str]) 
     )
 
 
-def _write_run_info(spec: RunSpec, study_dir: Path, command: list[str], wall_s: float) -> dict:
+def _write_run_info(spec: RunSpec, study_dir: Path, command: list[str], code: dict, wall_s: float) -> dict:
     folder = spec.folder(study_dir)
     evaluations = find_runs(folder, spec.algo, spec.env, finished_only=True)
     if not evaluations:
@@ -224,7 +224,7 @@ def _write_run_info(spec: RunSpec, study_dir: Path, command: list[str], wall_s: 
         "finished": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.platform()}",
         "versions": _versions(),
-        "code": _code_version(),
+        "code": code,
         "command": command,
     }
     temporary = folder / "run.json.tmp"
@@ -347,14 +347,14 @@ def run_study(
         print(
             f"study {study_dir}: {total} runs, {skipped} already finished, {len(todo)} to train, {workers} workers", flush=True
         )
-        running: dict[RunSpec, tuple[subprocess.Popen, float, list[str]]] = {}
+        running: dict[RunSpec, tuple[subprocess.Popen, float, list[str], dict]] = {}
         failed: list[RunSpec] = []
         walls: dict[str, list[float]] = {}
 
         def stop(signum, frame):
-            for process, _, _ in running.values():
+            for process, *_ in running.values():
                 process.terminate()
-            for process, _, _ in running.values():
+            for process, *_ in running.values():
                 process.wait()
             raise KeyboardInterrupt(f"stopped by signal {signum}; unfinished runs will be redone next time")
 
@@ -391,16 +391,17 @@ def run_study(
                         preexec_fn=_die_with_parent,
                     )
                     log.close()
-                    running[spec] = (process, time.time(), command)
+                    # the code as the child imports it, not as it may be by the time the run ends
+                    running[spec] = (process, time.time(), command, _code_version())
                     print(f"started {spec.label} ({spec.n_timesteps} steps)", flush=True)
-                for spec, (process, started, command) in list(running.items()):
+                for spec, (process, started, command, code) in list(running.items()):
                     if process.poll() is None:
                         continue
                     del running[spec]
                     wall = time.time() - started
                     if process.returncode == 0:
                         try:
-                            info = _write_run_info(spec, study_dir, command, wall)
+                            info = _write_run_info(spec, study_dir, command, code, wall)
                         except RuntimeError as error:
                             print(f"FAILED {spec.label}: {error}", flush=True)
                             failed.append(spec)
@@ -422,7 +423,7 @@ def run_study(
                     time.sleep(poll_s)
         finally:
             signal.signal(signal.SIGTERM, previous)
-            for process, _, _ in running.values():
+            for process, *_ in running.values():
                 process.terminate()
                 process.wait()
     return failed
