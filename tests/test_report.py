@@ -128,7 +128,7 @@ def test_table_numbers_equal_numpy_on_the_npz_files(study):
 def test_format_table_marks_missing_cells_and_step_ranges():
     rows = [{"env": "A-v0", "variant": "ersac", "n_seeds": 1, "n_timesteps": "20000-1000000", "mean": -1.25, "std": 0.0}]
     last_line = report.format_table(rows, ["ersac", "sac"]).strip().splitlines()[-1]
-    assert last_line == "| A-v0 | -1.2 ± 0.0 (1 seed, 20k-1M steps) | – |"
+    assert last_line == "| A-v0 | -1.2 (1 seed, 20k-1M steps) | – |"  # no spread claimed from one seed
 
 
 def test_iqm_is_scipy_trim_mean():
@@ -166,11 +166,25 @@ def test_aggregate_is_iqm_of_min_max_normalised_scores(study):
         for (_, variant, _), score in scores.items():
             pooled[variant].append((score - low) / (high - low))
     for variant, scores in pooled.items():
-        row = rows["all", variant]
+        row = rows["+".join(sorted(ENVS)), variant]
         assert int(row["n_runs"]) == len(scores) == (6 if variant == "ersac" else 4)
         assert float(row["iqm"]) == pytest.approx(report.iqm(np.array(scores)))
         assert float(row["ci_low"]) <= float(row["iqm"]) <= float(row["ci_high"])
-    assert {task for task, _ in rows} == {"all", *ENVS}
+    assert {task for task, _ in rows} == {"+".join(sorted(ENVS)), *ENVS}
+
+
+def test_only_tasks_run_with_the_same_variants_are_pooled(tmp_path):
+    """Tranche 2 has no TD3: pooling TD3's tranche-1 runs against ERSAC's runs of both tranches would rank them
+    on different tasks."""
+    rng = np.random.default_rng(2)
+    grid = {"A-v0": ("ersac", "td3"), "B-v0": ("ersac", "td3"), "C-v0": ("ersac",), "D-v0": ("ersac",)}
+    for env, variants in grid.items():
+        for variant in variants:
+            write_run(tmp_path, variant, variant, env, 0, rng.normal(size=(4, 2)))
+    rows = report.aggregate_rows(report.load_study(tmp_path), ["ersac", "td3"], n_resamples=50)
+    pooled = {(row["task"], row["variant"]): row["n_runs"] for row in rows if "+" in row["task"]}
+    assert pooled == {("A-v0+B-v0", "ersac"): 2, ("A-v0+B-v0", "td3"): 2, ("C-v0+D-v0", "ersac"): 2}
+    assert {row["task"] for row in rows if "+" not in row["task"]} == set(grid)
 
 
 def test_a_task_where_every_run_scores_the_same_gives_one_half(tmp_path):

@@ -135,7 +135,9 @@ def format_table(rows: list[dict], variants: list[str], statistic: str = "") -> 
                 continue
             steps = "-".join(_short_steps(int(n)) for n in row["n_timesteps"].split("-"))
             seeds = f"{row['n_seeds']} seed{'s' if row['n_seeds'] > 1 else ''}"
-            line.append(f"{row[statistic + 'mean']:.1f} ± {row[statistic + 'std']:.1f} ({seeds}, {steps} steps)")
+            # one seed has no spread: "± 0.0" would claim one
+            spread = f" ± {row[statistic + 'std']:.1f}" if row["n_seeds"] > 1 else ""
+            line.append(f"{row[statistic + 'mean']:.1f}{spread} ({seeds}, {steps} steps)")
         lines.append("| " + " | ".join(line) + " |")
     return "\n".join(lines) + "\n"
 
@@ -186,11 +188,26 @@ def bootstrap_ci(scores: np.ndarray, n_resamples: int = 2000, seed: int = 0, con
     return float(low), float(high)
 
 
+def pooled_groups(normalized: dict[str, dict[str, np.ndarray]]) -> list[list[str]]:
+    """The tasks that may be pooled together: those run with the same set of variants, several tasks a group.
+
+    A variant pooled over tasks others lack would be ranked on other ground (tranche 2 has no TD3 or DDPG)."""
+    groups: dict[frozenset, list[str]] = defaultdict(list)
+    for env, cells in normalized.items():
+        groups[frozenset(cells)].append(env)
+    return [envs for envs in groups.values() if len(envs) > 1]
+
+
 def aggregate_rows(runs: list[StudyRun], variants: list[str], n_resamples: int = 2000, seed: int = 0) -> list[dict]:
-    """IQM and 95% bootstrap CI of the normalised scores per variant: pooled over tasks (``task="all"``), then per task."""
+    """IQM and 95% bootstrap CI of the normalised scores per variant: per group of :func:`pooled_groups` (``task``
+    is its envs joined by ``+``), then per task."""
     normalized = normalized_scores(runs, variants)
-    pooled = {variant: [cells[variant] for cells in normalized.values() if variant in cells] for variant in variants}
-    groups = [("all", variant, np.concatenate(parts)) for variant, parts in pooled.items() if parts]
+    groups = [
+        ("+".join(envs), variant, np.concatenate([normalized[env][variant] for env in envs]))
+        for envs in pooled_groups(normalized)
+        for variant in variants
+        if variant in normalized[envs[0]]
+    ]
     groups += [(env, variant, scores) for env, cells in normalized.items() for variant, scores in cells.items()]
     rows = []
     for task, variant, scores in groups:
@@ -332,18 +349,21 @@ def _slug(env: str) -> str:
 
 
 def _write_aggregate(rows: list[dict], out_dir: Path) -> list[Path]:
-    pooled = [row for row in rows if row["task"] == "all"]
-    figure, axes = _pyplot().subplots(figsize=(6.4, 0.5 * len(pooled) + 1.8))
-    y = np.arange(len(pooled))[::-1]
-    centre = np.array([row["iqm"] for row in pooled])
-    low = np.nan_to_num(centre - np.array([row["ci_low"] for row in pooled]))
-    high = np.nan_to_num(np.array([row["ci_high"] for row in pooled]) - centre)
-    axes.errorbar(centre, y, xerr=[low, high], fmt="o", capsize=4)
-    axes.set_yticks(y, [f"{row['variant']} ({row['n_runs']} runs)" for row in pooled])
-    axes.set_xlim(-0.05, 1.05)
-    axes.set_xlabel("IQM of normalised score (95% bootstrap CI)")
-    axes.set_title("Best mean eval reward, min-max normalised per task\nover all runs of these variants, pooled over tasks")
-    axes.grid(alpha=0.3, axis="x")
+    tasks = list(dict.fromkeys(row["task"] for row in rows))  # the pooled groups first, then each task
+    figure, panels = _pyplot().subplots(len(tasks), 1, figsize=(6.4, 0.45 * len(rows) + 1.2 * len(tasks)), squeeze=False)
+    for axes, task in zip(panels[:, 0], tasks):
+        shown = [row for row in rows if row["task"] == task]
+        y = np.arange(len(shown))[::-1]
+        centre = np.array([row["iqm"] for row in shown])
+        low = np.nan_to_num(centre - np.array([row["ci_low"] for row in shown]))
+        high = np.nan_to_num(np.array([row["ci_high"] for row in shown]) - centre)
+        axes.errorbar(centre, y, xerr=[low, high], fmt="o", capsize=4)
+        axes.set_yticks(y, [f"{row['variant']} ({row['n_runs']} run{'s' if row['n_runs'] > 1 else ''})" for row in shown])
+        axes.set_xlim(-0.05, 1.05)
+        axes.set_title(task.replace("+", " + "), fontsize=10)
+        axes.grid(alpha=0.3, axis="x")
+    panels[-1, 0].set_xlabel("IQM, min-max normalised per task (95% bootstrap CI)")
+    figure.suptitle("Best mean evaluation reward")
     return [_write_csv(out_dir / "aggregate.csv", rows), _save(figure, out_dir / "aggregate.png")]
 
 
@@ -420,12 +440,13 @@ def _write_summary(runs: list[StudyRun], aggregate: list[dict], written: list[Pa
     lines += ["## Best mean evaluation reward (mean ± std over seeds)", "", (out_dir / "table.md").read_text(), ""]
     lines += ["## Mean evaluation reward over the whole curve (mean ± std over seeds)", ""]
     lines += [(out_dir / "table_curve_mean.md").read_text(), ""]
-    lines += ["## IQM of min-max normalised scores, pooled over tasks (95% bootstrap CI)", ""]
-    lines += ["| variant | runs | IQM | 95% CI |", "|---|---|---|---|"]
+    lines += ["## IQM of min-max normalised scores (95% bootstrap CI)", ""]
+    lines += ["Pooled over the tasks run with the same variants, then per task; no interval from one run.", ""]
+    lines += ["| tasks | variant | runs | IQM | 95% CI |", "|---|---|---|---|---|"]
     for row in aggregate:
-        if row["task"] == "all":
-            interval = f"[{row['ci_low']:.2f}, {row['ci_high']:.2f}]"
-            lines.append(f"| {row['variant']} | {row['n_runs']} | {row['iqm']:.2f} | {interval} |")
+        interval = "–" if np.isnan(row["ci_low"]) else f"[{row['ci_low']:.2f}, {row['ci_high']:.2f}]"
+        task = row["task"].replace("+", " + ")
+        lines.append(f"| {task} | {row['variant']} | {row['n_runs']} | {row['iqm']:.2f} | {interval} |")
     lines += ["", "## Figures", ""]
     lines += [f"![{path.stem}]({path.name})" for path in written if path.suffix == ".png"]
     path = out_dir / "summary.md"
