@@ -84,6 +84,7 @@ def test_every_expected_file_is_written(study):
         "aggregate.csv",
         "aggregate.png",
         "qbias.csv",
+        "qbias_final.md",
         "eta_ablation.csv",
         "eta_ablation.png",
         "runs.csv",
@@ -215,6 +216,12 @@ def test_qbias_skips_variants_without_bias_rows(study):
     pendulum = [row for row in rows if row["env"] == "Pendulum-v1"]
     np.testing.assert_allclose([float(row["bias_mean"]) for row in pendulum], np.mean([log[1] for log in logs], axis=0))
     np.testing.assert_allclose([float(row["normalized_std"]) for row in pendulum], np.std([log[2] for log in logs], axis=0))
+    # the final-bias table: the last measurement, over the same seeds; "–" for the variant without bias logs
+    final = (out / "qbias_final.md").read_text().splitlines()
+    last = np.array([log[1][-1] for log in logs])
+    normalized = np.mean([log[2][-1] for log in logs])
+    assert final[0] == "| Task | ersac | sac-rscale |"
+    assert f"| Pendulum-v1 | {last.mean():+.1f} ± {last.std():.1f} ({normalized:+.2f}) at 2k | – |" in final
 
 
 def test_eta_ablation_uses_only_the_seeds_the_ablation_has(study):

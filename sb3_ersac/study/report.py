@@ -279,6 +279,26 @@ def qbias_rows(runs: list[StudyRun], variants: list[str]) -> list[dict]:
     return rows
 
 
+def format_final_bias(rows: list[dict], variants: list[str]) -> str:
+    """Markdown of the last Q-bias measurement of each (env, variant) in :func:`qbias_rows`: ``mean ± std (normalised
+    mean)`` over seeds, ``–`` where none was logged."""
+    last = {}
+    for row in rows:
+        last[row["env"], row["variant"]] = row  # rows run in timestep order, so the last one stays
+    lines = ["| Task | " + " | ".join(variants) + " |", "|---" * (len(variants) + 1) + "|"]
+    for env in sorted({row["env"] for row in rows}):
+        line = [env]
+        for variant in variants:
+            row = last.get((env, variant))
+            if row is None:
+                line.append("–")
+                continue
+            spread = f" ± {row['bias_std']:.1f}" if row["n_seeds"] > 1 else ""
+            line.append(f"{row['bias_mean']:+.1f}{spread} ({row['normalized_mean']:+.2f}) at {_short_steps(row['timestep'])}")
+        lines.append("| " + " | ".join(line) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def eta_ablation_rows(runs: list[StudyRun]) -> list[dict]:
     """Score vs. eta per env over the ersac-family runs (``ersac`` and ``ersac-eta*``), grouped by run.json's ``eta``.
 
@@ -440,6 +460,9 @@ def _write_summary(runs: list[StudyRun], aggregate: list[dict], written: list[Pa
     lines += ["## Best mean evaluation reward (mean ± std over seeds)", "", (out_dir / "table.md").read_text(), ""]
     lines += ["## Mean evaluation reward over the whole curve (mean ± std over seeds)", ""]
     lines += [(out_dir / "table_curve_mean.md").read_text(), ""]
+    if (out_dir / "qbias_final.md").is_file():
+        lines += ["## Q-value bias at the last measurement: Q - Monte-Carlo return, mean ± std over seeds", ""]
+        lines += ["In brackets: normalised by max(|MC return|, 10).", "", (out_dir / "qbias_final.md").read_text(), ""]
     lines += ["## IQM of min-max normalised scores (95% bootstrap CI)", ""]
     lines += ["Pooled over the tasks run with the same variants, then per task; no interval from one run.", ""]
     lines += ["| tasks | variant | runs | IQM | 95% CI |", "|---|---|---|---|---|"]
@@ -482,6 +505,8 @@ def write_report(
         bias = qbias_rows(main, variants)
         if bias:
             written += _write_qbias(bias, out_dir)
+            (out_dir / "qbias_final.md").write_text(format_final_bias(bias, variants))
+            written.append(out_dir / "qbias_final.md")
     ablation = eta_ablation_rows(runs)
     if ablation:
         written += _write_eta_ablation(ablation, out_dir)
