@@ -87,6 +87,7 @@ def test_every_expected_file_is_written(study):
         "qbias_final.md",
         "eta_ablation.csv",
         "eta_ablation.png",
+        "eta_ablation.md",
         "runs.csv",
         "summary.md",
         "table_curve_mean.md",
@@ -232,9 +233,25 @@ def test_eta_ablation_uses_only_the_seeds_the_ablation_has(study):
         scores = [best(results["Pendulum-v1", variant, seed]) for seed in (0, 1)]  # not ersac's seed 2
         assert row["seeds"] == "0 1" and row["n_seeds"] == "2"
         np.testing.assert_allclose([float(row["mean"]), float(row["std"])], [np.mean(scores), np.std(scores)])
+    table = (out / "eta_ablation.md").read_text().splitlines()
+    assert table[0] == "| Task (seeds) | eta 0.1 | eta 0.25 |"
+    assert (
+        table[2]
+        == "| Pendulum-v1 (0-1) | " + " | ".join(f"{float(row['mean']):.1f} ± {float(row['std']):.1f}" for row in rows) + " |"
+    )
 
 
 def test_a_study_without_finished_runs_writes_nothing(tmp_path):
     write_run(tmp_path, "sac", "sac", "Pendulum-v1", 0, np.zeros((2, 2)), finished=False)
     assert report.write_report(tmp_path, tmp_path / "results") == []
     assert list((tmp_path / "results").iterdir()) == []
+
+
+def test_summary_leaves_out_tables_of_an_earlier_report(tmp_path):
+    write_run(tmp_path, "sac", "sac", "Pendulum-v1", 0, np.zeros((2, 2)))
+    out = tmp_path / "results"
+    out.mkdir()
+    (out / "eta_ablation.md").write_text("| stale |\n")
+    (out / "qbias_final.md").write_text("| stale |\n")
+    report.write_report(tmp_path, out, bootstrap_samples=10)
+    assert "stale" not in (out / "summary.md").read_text()

@@ -331,6 +331,22 @@ def eta_ablation_rows(runs: list[StudyRun]) -> list[dict]:
     return rows
 
 
+def format_eta_ablation(rows: list[dict]) -> str:
+    """Markdown of :func:`eta_ablation_rows`: one row per task (with its seeds), one column per eta."""
+    etas = sorted({row["eta"] for row in rows})
+    cells = {(row["env"], row["eta"]): row for row in rows}
+    lines = ["| Task (seeds) | " + " | ".join(f"eta {eta:g}" for eta in etas) + " |", "|---" * (len(etas) + 1) + "|"]
+    for env in dict.fromkeys(row["env"] for row in rows):
+        seeds = next(row["seeds"] for row in rows if row["env"] == env)
+        line = [f"{env} ({_seeds_label(seeds)})"]
+        for eta in etas:
+            row = cells.get((env, eta))
+            spread = f" ± {row['std']:.1f}" if row and row["n_seeds"] > 1 else ""
+            line.append(f"{row['mean']:.1f}{spread}" if row else "–")
+        lines.append("| " + " | ".join(line) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def _seeds_label(seeds: str) -> str:
     """'0 1 2' -> '0-2'; seeds that are not a run of consecutive integers stay listed."""
     numbers = [int(seed) for seed in seeds.split()]
@@ -460,9 +476,12 @@ def _write_summary(runs: list[StudyRun], aggregate: list[dict], written: list[Pa
     lines += ["## Best mean evaluation reward (mean ± std over seeds)", "", (out_dir / "table.md").read_text(), ""]
     lines += ["## Mean evaluation reward over the whole curve (mean ± std over seeds)", ""]
     lines += [(out_dir / "table_curve_mean.md").read_text(), ""]
-    if (out_dir / "qbias_final.md").is_file():
+    if out_dir / "qbias_final.md" in written:  # not a stale file of an earlier report
         lines += ["## Q-value bias at the last measurement: Q - Monte-Carlo return, mean ± std over seeds", ""]
         lines += ["In brackets: normalised by max(|MC return|, 10).", "", (out_dir / "qbias_final.md").read_text(), ""]
+    if out_dir / "eta_ablation.md" in written:
+        lines += ["## Eta ablation: best mean evaluation reward (mean ± std over the seeds every eta has)", ""]
+        lines += [(out_dir / "eta_ablation.md").read_text(), ""]
     lines += ["## IQM of min-max normalised scores (95% bootstrap CI)", ""]
     lines += ["Pooled over the tasks run with the same variants, then per task; no interval from one run.", ""]
     lines += ["| tasks | variant | runs | IQM | 95% CI |", "|---|---|---|---|---|"]
@@ -510,6 +529,8 @@ def write_report(
     ablation = eta_ablation_rows(runs)
     if ablation:
         written += _write_eta_ablation(ablation, out_dir)
+        (out_dir / "eta_ablation.md").write_text(format_eta_ablation(ablation))
+        written.append(out_dir / "eta_ablation.md")
     if runs:
         written.append(_write_csv(out_dir / "runs.csv", run_rows(runs)))
     if main:
