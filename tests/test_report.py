@@ -255,3 +255,16 @@ def test_summary_leaves_out_tables_of_an_earlier_report(tmp_path):
     (out / "qbias_final.md").write_text("| stale |\n")
     report.write_report(tmp_path, out, bootstrap_samples=10)
     assert "stale" not in (out / "summary.md").read_text()
+
+
+def test_report_command_with_seeds_reports_only_those_seeds(study, tmp_path):
+    from sb3_ersac.study.__main__ import main
+
+    root, _, _, results = study
+    assert main(["report", "--study-dir", str(root), "--out", str(tmp_path), "--seeds", "1-2"]) == 0
+    rows = read_csv(tmp_path / "table.csv")
+    assert {row["seeds"] for row in rows if row["variant"] == "ersac"} == {"1 2"}
+    assert {row["seeds"] for row in rows if row["variant"] == "sac-rscale"} == {"1"}
+    row = next(row for row in rows if row["env"] == "Pendulum-v1" and row["variant"] == "ersac")
+    assert float(row["mean"]) == pytest.approx(np.mean([best(results["Pendulum-v1", "ersac", seed]) for seed in (1, 2)]))
+    assert {int(row["seed"]) for row in read_csv(tmp_path / "runs.csv")} == {1, 2}

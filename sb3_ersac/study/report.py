@@ -13,6 +13,7 @@ import csv
 import json
 import os
 from collections import defaultdict
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -502,10 +503,14 @@ def write_report(
     main_variants: list[str] | None = None,
     bootstrap_samples: int = 2000,
     seed: int = 0,
+    only_seeds: Sequence[int] | None = None,
 ) -> list[Path]:
     """Write the report of ``study_dir`` into ``out_dir`` and return the paths written (a file whose data is absent
-    is not written). ``main_variants``: Table 1's columns in order, default :data:`MAIN_VARIANTS` present."""
+    is not written). ``main_variants``: Table 1's columns in order, default :data:`MAIN_VARIANTS` present.
+    ``only_seeds``: report these seeds' runs only, e.g. the seeds every variant has finished while a study runs."""
     runs = load_study(study_dir)
+    if only_seeds is not None:
+        runs = [run for run in runs if run.seed in set(only_seeds)]
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     present = {run.variant for run in runs}
