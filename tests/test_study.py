@@ -139,12 +139,13 @@ def test_report_of_a_tiny_real_study(tiny_study, tmp_path):
         "runs.csv",
         "summary.md",
         "table_curve_mean.md",
+        "qbias_final.md",
     } <= written
     table = (tmp_path / "table.md").read_text()
     for spec in specs:
         with np.load(next(spec.folder(study).glob("*/Pendulum-v1_1/evaluations.npz"))) as data:
             best = data["results"].mean(axis=1).max()
-        assert f"{best:.1f} ± 0.0 (1 seed, 400 steps)" in table
+        assert f"| {best:.1f} (1 seed, 400 steps) |" in table  # one seed: no spread
 
 
 def _processes_mentioning(text: str) -> list[int]:
