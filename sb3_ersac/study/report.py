@@ -13,7 +13,7 @@ import csv
 import json
 import os
 from collections import defaultdict
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -121,26 +121,32 @@ def table_rows(runs: list[StudyRun], variants: list[str]) -> list[dict]:
     return rows
 
 
+def _spread(std: float, n_seeds: int) -> str:
+    """`` ± std``, or nothing for one seed: "± 0.0" would claim a spread one seed cannot show."""
+    return f" ± {std:.1f}" if n_seeds > 1 else ""
+
+
+def _task_grid(cells: dict[tuple[str, str], dict], variants: list[str], text: Callable[[dict], str]) -> str:
+    """Markdown with one row per task, one column per variant: ``text(cell)``, or ``–`` where the cell is absent."""
+    lines = ["| Task | " + " | ".join(variants) + " |", "|---" * (len(variants) + 1) + "|"]
+    for env in sorted({env for env, _ in cells}):
+        line = [env] + [text(cells[env, variant]) if (env, variant) in cells else "–" for variant in variants]
+        lines.append("| " + " | ".join(line) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def format_table(rows: list[dict], variants: list[str], statistic: str = "") -> str:
     """Markdown of :func:`table_rows`: one row per task, one column per variant, ``–`` where no run finished.
 
     ``statistic``: ``""`` for the best mean evaluation reward, ``"curve_"`` for the mean over the curve."""
-    cells = {(row["env"], row["variant"]): row for row in rows}
-    lines = ["| Task | " + " | ".join(variants) + " |", "|---" * (len(variants) + 1) + "|"]
-    for env in sorted({row["env"] for row in rows}):
-        line = [env]
-        for variant in variants:
-            row = cells.get((env, variant))
-            if row is None:
-                line.append("–")
-                continue
-            steps = "-".join(_short_steps(int(n)) for n in row["n_timesteps"].split("-"))
-            seeds = f"{row['n_seeds']} seed{'s' if row['n_seeds'] > 1 else ''}"
-            # one seed has no spread: "± 0.0" would claim one
-            spread = f" ± {row[statistic + 'std']:.1f}" if row["n_seeds"] > 1 else ""
-            line.append(f"{row[statistic + 'mean']:.1f}{spread} ({seeds}, {steps} steps)")
-        lines.append("| " + " | ".join(line) + " |")
-    return "\n".join(lines) + "\n"
+
+    def text(row: dict) -> str:
+        steps = "-".join(_short_steps(int(n)) for n in row["n_timesteps"].split("-"))
+        seeds = f"{row['n_seeds']} seed{'s' if row['n_seeds'] > 1 else ''}"
+        spread = _spread(row[statistic + "std"], row["n_seeds"])
+        return f"{row[statistic + 'mean']:.1f}{spread} ({seeds}, {steps} steps)"
+
+    return _task_grid({(row["env"], row["variant"]): row for row in rows}, variants, text)
 
 
 def normalized_scores(runs: list[StudyRun], variants: list[str]) -> dict[str, dict[str, np.ndarray]]:
@@ -286,18 +292,12 @@ def format_final_bias(rows: list[dict], variants: list[str]) -> str:
     last = {}
     for row in rows:
         last[row["env"], row["variant"]] = row  # rows run in timestep order, so the last one stays
-    lines = ["| Task | " + " | ".join(variants) + " |", "|---" * (len(variants) + 1) + "|"]
-    for env in sorted({row["env"] for row in rows}):
-        line = [env]
-        for variant in variants:
-            row = last.get((env, variant))
-            if row is None:
-                line.append("–")
-                continue
-            spread = f" ± {row['bias_std']:.1f}" if row["n_seeds"] > 1 else ""
-            line.append(f"{row['bias_mean']:+.1f}{spread} ({row['normalized_mean']:+.2f}) at {_short_steps(row['timestep'])}")
-        lines.append("| " + " | ".join(line) + " |")
-    return "\n".join(lines) + "\n"
+
+    def text(row: dict) -> str:
+        spread = _spread(row["bias_std"], row["n_seeds"])
+        return f"{row['bias_mean']:+.1f}{spread} ({row['normalized_mean']:+.2f}) at {_short_steps(row['timestep'])}"
+
+    return _task_grid(last, variants, text)
 
 
 def eta_ablation_rows(runs: list[StudyRun]) -> list[dict]:
@@ -342,8 +342,7 @@ def format_eta_ablation(rows: list[dict]) -> str:
         line = [f"{env} ({_seeds_label(seeds)})"]
         for eta in etas:
             row = cells.get((env, eta))
-            spread = f" ± {row['std']:.1f}" if row and row["n_seeds"] > 1 else ""
-            line.append(f"{row['mean']:.1f}{spread}" if row else "–")
+            line.append(f"{row['mean']:.1f}{_spread(row['std'], row['n_seeds'])}" if row else "–")
         lines.append("| " + " | ".join(line) + " |")
     return "\n".join(lines) + "\n"
 
