@@ -1,0 +1,38 @@
+!!python/object/apply:collections.OrderedDict
+- - - batch_size
+    - 256
+  - - buffer_size
+    - 100000
+  - - callback
+    - - sb3_ersac.common.callbacks.CSVLogCallback:
+          folder: /work/main/docs/results/study/runs/td3/InvertedPendulum-v5/seed4
+      - sb3_ersac.common.callbacks.QBiasCallback:
+          eval_freq: 2000
+  - - gamma
+    - 0.99
+  - - gradient_steps
+    - 1
+  - - learning_rate
+    - 0.0003
+  - - learning_starts
+    - 1000
+  - - n_timesteps
+    - 20000
+  - - noise_std
+    - 0.1
+  - - noise_type
+    - normal
+  - - policy
+    - MlpPolicy
+  - - policy_delay
+    - 2
+  - - policy_kwargs
+    - dict(net_arch=[256, 256], activation_fn=nn.ReLU)
+  - - target_noise_clip
+    - 0.5
+  - - target_policy_noise
+    - 0.2
+  - - tau
+    - 0.005
+  - - train_freq
+    - 1
