@@ -509,7 +509,8 @@ def write_report(
     ``only_seeds``: report these seeds' runs only, e.g. the seeds every variant has finished while a study runs."""
     runs = load_study(study_dir)
     if only_seeds is not None:
-        runs = [run for run in runs if run.seed in set(only_seeds)]
+        wanted = set(only_seeds)
+        runs = [run for run in runs if run.seed in wanted]
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     present = {run.variant for run in runs}
