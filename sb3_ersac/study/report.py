@@ -126,11 +126,20 @@ def _spread(std: float, n_seeds: int) -> str:
     return f" ± {std:.1f}" if n_seeds > 1 else ""
 
 
-def _task_grid(cells: dict[tuple[str, str], dict], variants: list[str], text: Callable[[dict], str]) -> str:
-    """Markdown with one row per task, one column per variant: ``text(cell)``, or ``–`` where the cell is absent."""
-    lines = ["| Task | " + " | ".join(variants) + " |", "|---" * (len(variants) + 1) + "|"]
+def _task_grid(
+    cells: dict[tuple[str, object], dict],
+    columns: list,
+    text: Callable[[dict], str],
+    heading: Callable[[object], str] = str,
+    label: Callable[[str], str] = str,
+    first: str = "Task",
+) -> str:
+    """Markdown with one row per task, one column per ``columns`` entry: ``text(cell)``, or ``–`` where the cell is absent.
+
+    ``heading`` names a column, ``label`` a task's row, ``first`` the task column."""
+    lines = [f"| {first} | " + " | ".join(map(heading, columns)) + " |", "|---" * (len(columns) + 1) + "|"]
     for env in sorted({env for env, _ in cells}):
-        line = [env] + [text(cells[env, variant]) if (env, variant) in cells else "–" for variant in variants]
+        line = [label(env)] + [text(cells[env, column]) if (env, column) in cells else "–" for column in columns]
         lines.append("| " + " | ".join(line) + " |")
     return "\n".join(lines) + "\n"
 
@@ -334,17 +343,15 @@ def eta_ablation_rows(runs: list[StudyRun]) -> list[dict]:
 
 def format_eta_ablation(rows: list[dict]) -> str:
     """Markdown of :func:`eta_ablation_rows`: one row per task (with its seeds), one column per eta."""
-    etas = sorted({row["eta"] for row in rows})
-    cells = {(row["env"], row["eta"]): row for row in rows}
-    lines = ["| Task (seeds) | " + " | ".join(f"eta {eta:g}" for eta in etas) + " |", "|---" * (len(etas) + 1) + "|"]
-    for env in dict.fromkeys(row["env"] for row in rows):
-        seeds = next(row["seeds"] for row in rows if row["env"] == env)
-        line = [f"{env} ({_seeds_label(seeds)})"]
-        for eta in etas:
-            row = cells.get((env, eta))
-            line.append(f"{row['mean']:.1f}{_spread(row['std'], row['n_seeds'])}" if row else "–")
-        lines.append("| " + " | ".join(line) + " |")
-    return "\n".join(lines) + "\n"
+    seeds = {row["env"]: row["seeds"] for row in rows}
+    return _task_grid(
+        {(row["env"], row["eta"]): row for row in rows},
+        sorted({row["eta"] for row in rows}),
+        lambda row: f"{row['mean']:.1f}{_spread(row['std'], row['n_seeds'])}",
+        heading=lambda eta: f"eta {eta:g}",
+        label=lambda env: f"{env} ({_seeds_label(seeds[env])})",
+        first="Task (seeds)",
+    )
 
 
 def _seeds_label(seeds: str) -> str:

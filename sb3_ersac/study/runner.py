@@ -171,7 +171,18 @@ def mean_reward_scale(progress_csv: Path) -> float | None:
     return sum(values) / len(values) if values else None
 
 
-def _train_command(spec: RunSpec, study_dir: Path, extra_params: Sequence[str]) -> list[str]:
+def _control_scale(spec: RunSpec, study_dir: Path) -> float | None:
+    """The reward scale a control run multiplies rewards by: its ERSAC run's mean; ``None`` for other runs."""
+    source = spec.source()
+    if source is None:
+        return None
+    scale = read_run_info(source, study_dir)["reward_scale"]
+    if scale is None:
+        raise RuntimeError(f"{source.label} logged no reward scale, so {spec.label} cannot be set up.")
+    return scale
+
+
+def _train_command(spec: RunSpec, study_dir: Path, extra_params: Sequence[str], control_scale: float | None) -> list[str]:
     folder = spec.folder(study_dir)
     callbacks = [
         {"sb3_ersac.common.callbacks.CSVLogCallback": {"folder": str(folder)}},
@@ -181,12 +192,8 @@ def _train_command(spec: RunSpec, study_dir: Path, extra_params: Sequence[str]) 
     _, eta = parse_variant(spec.variant)
     if eta is not None:
         params.append(f"eta:{eta!r}")
-    source = spec.source()
-    if source is not None:
-        scale = read_run_info(source, study_dir)["reward_scale"]
-        if scale is None:
-            raise RuntimeError(f"{source.label} logged no reward scale, so {spec.label} cannot be set up.")
-        wrapper = {"sb3_ersac.study.wrappers.ScaleReward": {"scale": scale}}
+    if control_scale is not None:
+        wrapper = {"sb3_ersac.study.wrappers.ScaleReward": {"scale": control_scale}}
         params.append(f"env_wrapper:{wrapper!r}")
     params += list(extra_params)
     return train_command(
@@ -202,7 +209,9 @@ def _train_command(spec: RunSpec, study_dir: Path, extra_params: Sequence[str]) 
     )
 
 
-def _write_run_info(spec: RunSpec, study_dir: Path, command: list[str], code: dict, wall_s: float) -> dict:
+def _write_run_info(
+    spec: RunSpec, study_dir: Path, command: list[str], code: dict, wall_s: float, control_scale: float | None
+) -> dict:
     folder = spec.folder(study_dir)
     evaluations = find_runs(folder, spec.algo, spec.env, finished_only=True)
     if not evaluations:
@@ -218,7 +227,7 @@ def _write_run_info(spec: RunSpec, study_dir: Path, command: list[str], code: di
         "bias_freq": spec.bias_freq,
         "eta": spec.eta,
         "reward_scale": mean_reward_scale(folder / "progress.csv") if spec.algo == "ersac" else None,
-        "control_scale": read_run_info(spec.source(), study_dir)["reward_scale"] if spec.source() else None,
+        "control_scale": control_scale,
         "best_mean_reward": evaluations[-1].best_mean_reward,
         "wall_s": round(wall_s, 1),
         "finished": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
@@ -374,7 +383,8 @@ def run_study(
                         shutil.rmtree(folder)
                     folder.mkdir(parents=True)
                     try:
-                        command = _train_command(spec, study_dir, extra_params)
+                        control_scale = _control_scale(spec, study_dir)
+                        command = _train_command(spec, study_dir, extra_params, control_scale)
                     except RuntimeError as error:
                         print(f"cannot start {spec.label}: {error}", flush=True)
                         failed.append(spec)
@@ -392,16 +402,16 @@ def run_study(
                     )
                     log.close()
                     # the code as the child imports it, not as it may be by the time the run ends
-                    running[spec] = (process, time.time(), command, _code_version())
+                    running[spec] = (process, time.time(), command, _code_version(), control_scale)
                     print(f"started {spec.label} ({spec.n_timesteps} steps)", flush=True)
-                for spec, (process, started, command, code) in list(running.items()):
+                for spec, (process, started, command, code, control_scale) in list(running.items()):
                     if process.poll() is None:
                         continue
                     del running[spec]
                     wall = time.time() - started
                     if process.returncode == 0:
                         try:
-                            info = _write_run_info(spec, study_dir, command, code, wall)
+                            info = _write_run_info(spec, study_dir, command, code, wall, control_scale)
                         except RuntimeError as error:
                             print(f"FAILED {spec.label}: {error}", flush=True)
                             failed.append(spec)
