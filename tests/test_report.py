@@ -88,6 +88,7 @@ def test_every_expected_file_is_written(study):
         "eta_ablation.csv",
         "eta_ablation.png",
         "eta_ablation.md",
+        "eta_ablation_curve_mean.md",
         "runs.csv",
         "summary.md",
         "table_curve_mean.md",
@@ -231,13 +232,24 @@ def test_eta_ablation_uses_only_the_seeds_the_ablation_has(study):
     assert [(row["env"], float(row["eta"])) for row in rows] == [("Pendulum-v1", 0.1), ("Pendulum-v1", 0.25)]
     for row, variant in zip(rows, ("ersac", "ersac-eta0.25")):
         scores = [best(results["Pendulum-v1", variant, seed]) for seed in (0, 1)]  # not ersac's seed 2
+        curve_means = [results["Pendulum-v1", variant, seed].mean() for seed in (0, 1)]
         assert row["seeds"] == "0 1" and row["n_seeds"] == "2"
         np.testing.assert_allclose([float(row["mean"]), float(row["std"])], [np.mean(scores), np.std(scores)])
+        np.testing.assert_allclose(
+            [float(row["curve_mean"]), float(row["curve_std"])], [np.mean(curve_means), np.std(curve_means)]
+        )
     table = (out / "eta_ablation.md").read_text().splitlines()
     assert table[0] == "| Task (seeds) | eta 0.1 | eta 0.25 |"
     assert (
         table[2]
         == "| Pendulum-v1 (0-1) | " + " | ".join(f"{float(row['mean']):.1f} ± {float(row['std']):.1f}" for row in rows) + " |"
+    )
+    curve_table = (out / "eta_ablation_curve_mean.md").read_text().splitlines()
+    assert (
+        curve_table[2]
+        == "| Pendulum-v1 (0-1) | "
+        + " | ".join(f"{float(row['curve_mean']):.1f} ± {float(row['curve_std']):.1f}" for row in rows)
+        + " |"
     )
 
 
@@ -252,6 +264,7 @@ def test_summary_leaves_out_tables_of_an_earlier_report(tmp_path):
     out = tmp_path / "results"
     out.mkdir()
     (out / "eta_ablation.md").write_text("| stale |\n")
+    (out / "eta_ablation_curve_mean.md").write_text("| stale |\n")
     (out / "qbias_final.md").write_text("| stale |\n")
     report.write_report(tmp_path, out, bootstrap_samples=10)
     assert "stale" not in (out / "summary.md").read_text()

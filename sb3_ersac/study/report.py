@@ -322,32 +322,39 @@ def eta_ablation_rows(runs: list[StudyRun]) -> list[dict]:
         if variants == {"ersac"}:
             continue
         seeds = set.intersection(*({run.seed for run in in_env if run.variant == variant} for variant in variants))
-        by_eta: dict[float, dict[int, float]] = defaultdict(dict)
+        by_eta: dict[float, dict[int, StudyRun]] = defaultdict(dict)
         for run in in_env:
             if run.seed in seeds:
-                by_eta[run.eta].setdefault(run.seed, run.score)  # one run per seed where two variants share an eta
-        for eta, scores in sorted(by_eta.items()):
-            values = np.array([score for _, score in sorted(scores.items())])
+                by_eta[run.eta].setdefault(run.seed, run)  # one run per seed where two variants share an eta
+        for eta, by_seed in sorted(by_eta.items()):
+            chosen = [run for _, run in sorted(by_seed.items())]
+            scores = np.array([run.score for run in chosen])
+            # the best score saturates on easy tasks at every eta; the curve mean also counts how soon
+            curve_means = np.array([run.evaluations.mean_curve.mean() for run in chosen])
             rows.append(
                 {
                     "env": env,
                     "eta": eta,
-                    "n_seeds": len(values),
-                    "mean": float(values.mean()),
-                    "std": float(values.std()),
-                    "seeds": " ".join(str(seed) for seed in sorted(scores)),
+                    "n_seeds": len(chosen),
+                    "mean": float(scores.mean()),
+                    "std": float(scores.std()),
+                    "seeds": " ".join(str(seed) for seed in sorted(by_seed)),
+                    "curve_mean": float(curve_means.mean()),
+                    "curve_std": float(curve_means.std()),
                 }
             )
     return rows
 
 
-def format_eta_ablation(rows: list[dict]) -> str:
-    """Markdown of :func:`eta_ablation_rows`: one row per task (with its seeds), one column per eta."""
+def format_eta_ablation(rows: list[dict], statistic: str = "") -> str:
+    """Markdown of :func:`eta_ablation_rows`: one row per task (with its seeds), one column per eta.
+
+    ``statistic``: ``""`` for the best mean evaluation reward, ``"curve_"`` for the mean over the curve."""
     seeds = {row["env"]: row["seeds"] for row in rows}
     return _task_grid(
         {(row["env"], row["eta"]): row for row in rows},
         sorted({row["eta"] for row in rows}),
-        lambda row: f"{row['mean']:.1f}{_spread(row['std'], row['n_seeds'])}",
+        lambda row: f"{row[statistic + 'mean']:.1f}{_spread(row[statistic + 'std'], row['n_seeds'])}",
         heading=lambda eta: f"eta {eta:g}",
         label=lambda env: f"{env} ({_seeds_label(seeds[env])})",
         first="Task (seeds)",
@@ -451,20 +458,26 @@ def _write_qbias(rows: list[dict], out_dir: Path) -> list[Path]:
 
 
 def _write_eta_ablation(rows: list[dict], out_dir: Path) -> list[Path]:
+    """``eta_ablation.png``: per task (columns), the best score (top) and the curve mean (bottom) against eta."""
     envs = list(dict.fromkeys(row["env"] for row in rows))
-    figure, panels = _pyplot().subplots(1, len(envs), figsize=(4.5 * len(envs), 3.8), squeeze=False)
-    for axes, env in zip(panels[0], envs):
+    figure, panels = _pyplot().subplots(2, len(envs), figsize=(4.5 * len(envs), 7.2), squeeze=False)
+    for column, env in enumerate(envs):
         points = [row for row in rows if row["env"] == env]
-        etas = [row["eta"] for row in points]
-        axes.errorbar(etas, [row["mean"] for row in points], yerr=[row["std"] for row in points], marker="o", capsize=4)
-        if min(etas) > 0:
-            axes.set_xscale("log")
-            axes.minorticks_off()
-        axes.set_xticks(etas, [f"{eta:g}" for eta in etas])
-        axes.set_title(f"{env} (seeds {_seeds_label(points[0]['seeds'])})")
-        axes.set_xlabel("eta")
-        axes.set_ylabel("best mean eval reward (± std)")
-        axes.grid(alpha=0.3)
+        # evenly spaced: on a linear axis the ticks of eta 0 and 0.05 overlap, and a log axis has no 0
+        positions = range(len(points))
+        for axes, statistic, name in (
+            (panels[0, column], "", "best mean eval reward"),
+            (panels[1, column], "curve_", "mean over the curve"),
+        ):
+            means = [row[statistic + "mean"] for row in points]
+            spreads = [row[statistic + "std"] for row in points]
+            axes.errorbar(positions, means, yerr=spreads, marker="o", capsize=4)
+            axes.set_xticks(positions, [f"{row['eta']:g}" for row in points])
+            axes.set_xlabel("eta (not to scale)")
+            axes.set_ylabel(f"{name} (± std)")
+            axes.grid(alpha=0.3)
+        seeds = points[0]["seeds"]
+        panels[0, column].set_title(f"{env} (seed{'s' if ' ' in seeds else ''} {_seeds_label(seeds)})")
     figure.suptitle("ERSAC: eta ablation, every eta on the same seeds")
     return [_save(figure, out_dir / "eta_ablation.png"), _write_csv(out_dir / "eta_ablation.csv", rows)]
 
@@ -489,6 +502,8 @@ def _write_summary(runs: list[StudyRun], aggregate: list[dict], written: list[Pa
     if out_dir / "eta_ablation.md" in written:
         lines += ["## Eta ablation: best mean evaluation reward (mean ± std over the seeds every eta has)", ""]
         lines += [(out_dir / "eta_ablation.md").read_text(), ""]
+        lines += ["## Eta ablation: mean evaluation reward over the whole curve (same seeds)", ""]
+        lines += [(out_dir / "eta_ablation_curve_mean.md").read_text(), ""]
     lines += ["## IQM of min-max normalised scores (95% bootstrap CI)", ""]
     lines += ["Pooled over the tasks run with the same variants, then per task; no interval from one run.", ""]
     lines += ["| tasks | variant | runs | IQM | 95% CI |", "|---|---|---|---|---|"]
@@ -542,7 +557,8 @@ def write_report(
     if ablation:
         written += _write_eta_ablation(ablation, out_dir)
         (out_dir / "eta_ablation.md").write_text(format_eta_ablation(ablation))
-        written.append(out_dir / "eta_ablation.md")
+        (out_dir / "eta_ablation_curve_mean.md").write_text(format_eta_ablation(ablation, "curve_"))
+        written += [out_dir / "eta_ablation.md", out_dir / "eta_ablation_curve_mean.md"]
     if runs:
         written.append(_write_csv(out_dir / "runs.csv", run_rows(runs)))
     if main:
