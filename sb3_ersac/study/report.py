@@ -46,6 +46,11 @@ class StudyRun:
         """Best mean evaluation reward."""
         return self.evaluations.best_mean_reward
 
+    @property
+    def curve_mean(self) -> float:
+        """Mean evaluation reward over the whole curve (the area under it): it also counts how soon a run got there."""
+        return float(self.evaluations.mean_curve.mean())
+
 
 def _float_or_none(value) -> float | None:
     return None if value is None else float(value)
@@ -102,7 +107,7 @@ def table_rows(runs: list[StudyRun], variants: list[str]) -> list[dict]:
             scores = np.array([run.score for run in cell])
             # Where every run reaches the task's ceiling, the best score cannot rank them; the mean over the
             # whole evaluation curve (area under it) also counts how soon they got there.
-            curve_means = np.array([run.evaluations.mean_curve.mean() for run in cell])
+            curve_means = np.array([run.curve_mean for run in cell])
             steps = sorted({run.n_timesteps for run in cell})
             rows.append(
                 {
@@ -330,7 +335,7 @@ def eta_ablation_rows(runs: list[StudyRun]) -> list[dict]:
             chosen = [run for _, run in sorted(by_seed.items())]
             scores = np.array([run.score for run in chosen])
             # the best score saturates on easy tasks at every eta; the curve mean also counts how soon
-            curve_means = np.array([run.evaluations.mean_curve.mean() for run in chosen])
+            curve_means = np.array([run.curve_mean for run in chosen])
             rows.append(
                 {
                     "env": env,
