@@ -334,7 +334,6 @@ def eta_ablation_rows(runs: list[StudyRun]) -> list[dict]:
         for eta, by_seed in sorted(by_eta.items()):
             chosen = [run for _, run in sorted(by_seed.items())]
             scores = np.array([run.score for run in chosen])
-            # the best score saturates on easy tasks at every eta; the curve mean also counts how soon
             curve_means = np.array([run.curve_mean for run in chosen])
             rows.append(
                 {
@@ -343,7 +342,7 @@ def eta_ablation_rows(runs: list[StudyRun]) -> list[dict]:
                     "n_seeds": len(chosen),
                     "mean": float(scores.mean()),
                     "std": float(scores.std()),
-                    "seeds": " ".join(str(seed) for seed in sorted(by_seed)),
+                    "seeds": " ".join(str(run.seed) for run in chosen),
                     "curve_mean": float(curve_means.mean()),
                     "curve_std": float(curve_means.std()),
                 }
