@@ -281,3 +281,19 @@ def test_report_command_with_seeds_reports_only_those_seeds(study, tmp_path):
     row = next(row for row in rows if row["env"] == "Pendulum-v1" and row["variant"] == "ersac")
     assert float(row["mean"]) == pytest.approx(np.mean([best(results["Pendulum-v1", "ersac", seed]) for seed in (1, 2)]))
     assert {int(row["seed"]) for row in read_csv(tmp_path / "runs.csv")} == {1, 2}
+
+
+def test_matched_seeds_compares_each_task_on_the_seeds_every_variant_has(study, tmp_path):
+    from sb3_ersac.study.__main__ import main
+
+    root, _, _, results = study
+    assert main(["report", "--study-dir", str(root), "--out", str(tmp_path), "--matched-seeds"]) == 0
+    rows = read_csv(tmp_path / "table.csv")
+    assert {row["seeds"] for row in rows} == {"0 1"}  # ersac's seed 2 has no sac-rscale run
+    for row in rows:
+        scores = [best(results[row["env"], row["variant"], seed]) for seed in (0, 1)]
+        np.testing.assert_allclose([float(row["mean"]), float(row["std"])], [np.mean(scores), np.std(scores)])
+    assert {int(row["seed"]) for row in read_csv(tmp_path / "runs.csv")} == {0, 1, 2}
+    summary = (tmp_path / "summary.md").read_text()
+    assert "Left out of the tables and figures" in summary
+    assert "ersac MountainCarContinuous-v0 seed 2, ersac Pendulum-v1 seed 2." in summary

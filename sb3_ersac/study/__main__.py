@@ -61,11 +61,16 @@ def main(argv: list[str] | None = None) -> int:
     report.add_argument("--out", default="docs/results")
     report.add_argument("--variants", nargs="*", default=None, help="Table 1's columns, in order")
     report.add_argument("--seeds", nargs="+", default=None, help="report only these seeds' runs (default: all)")
+    report.add_argument(
+        "--matched-seeds",
+        action="store_true",
+        help="per task, only the seeds every variant of the task has finished (for a study stopped part-way)",
+    )
     args = parser.parse_args(argv)
 
     if args.command == "report":
         seeds = None if args.seeds is None else parse_seeds(args.seeds)
-        written = write_report(args.study_dir, args.out, args.variants, only_seeds=seeds)
+        written = write_report(args.study_dir, args.out, args.variants, only_seeds=seeds, matched_seeds=args.matched_seeds)
         if not written:
             print(f"{args.study_dir} has no finished runs yet: nothing to report.")
         return 0

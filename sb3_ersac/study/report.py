@@ -126,6 +126,23 @@ def table_rows(runs: list[StudyRun], variants: list[str]) -> list[dict]:
     return rows
 
 
+def _shared_seeds(runs: list[StudyRun]) -> set[int]:
+    """The seeds that every variant among ``runs`` has a finished run of."""
+    variants = {run.variant for run in runs}
+    return set.intersection(*({run.seed for run in runs if run.variant == variant} for variant in variants))
+
+
+def matched_seed_runs(runs: list[StudyRun]) -> list[StudyRun]:
+    """Per task, the runs of the seeds every variant run on that task has finished, so that a study stopped
+    part-way compares its variants on the same seeds in each row (a variant absent from a task does not count)."""
+    kept = []
+    for env in _envs(runs):
+        in_env = [run for run in runs if run.env == env]
+        seeds = _shared_seeds(in_env)
+        kept += [run for run in in_env if run.seed in seeds]
+    return kept
+
+
 def _spread(std: float, n_seeds: int) -> str:
     """`` ± std``, or nothing for one seed: "± 0.0" would claim a spread one seed cannot show."""
     return f" ± {std:.1f}" if n_seeds > 1 else ""
@@ -323,10 +340,9 @@ def eta_ablation_rows(runs: list[StudyRun]) -> list[dict]:
     rows = []
     for env in _envs(family):
         in_env = [run for run in family if run.env == env]
-        variants = {run.variant for run in in_env}
-        if variants == {"ersac"}:
+        if {run.variant for run in in_env} == {"ersac"}:
             continue
-        seeds = set.intersection(*({run.seed for run in in_env if run.variant == variant} for variant in variants))
+        seeds = _shared_seeds(in_env)
         by_eta: dict[float, dict[int, StudyRun]] = defaultdict(dict)
         for run in in_env:
             if run.seed in seeds:
@@ -492,11 +508,16 @@ def run_rows(runs: list[StudyRun]) -> list[dict]:
     return [{**{key: run.info.get(key) for key in keys}, "score": run.score} for run in runs]
 
 
-def _write_summary(runs: list[StudyRun], aggregate: list[dict], written: list[Path], out_dir: Path) -> Path:
+def _write_summary(
+    runs: list[StudyRun], aggregate: list[dict], written: list[Path], out_dir: Path, left_out: Sequence[StudyRun] = ()
+) -> Path:
     """``summary.md``: the table, the pooled IQM and the figures in one page, with what the runs cost."""
     lines = ["# Study summary", ""]
     lines += [f"{len(runs)} finished runs; {sum(run.info.get('wall_s') or 0 for run in runs) / 3600:.1f} h of run wall time"]
     lines += ["(summed over runs, which ran in parallel). Written by `python -m sb3_ersac.study report`.", ""]
+    if left_out:
+        named = ", ".join(f"{run.variant} {run.env} seed {run.seed}" for run in left_out)
+        lines += [f"Left out of the tables and figures, as not every variant of their task has their seed: {named}.", ""]
     lines += ["## Best mean evaluation reward (mean ± std over seeds)", "", (out_dir / "table.md").read_text(), ""]
     lines += ["## Mean evaluation reward over the whole curve (mean ± std over seeds)", ""]
     lines += [(out_dir / "table_curve_mean.md").read_text(), ""]
@@ -529,10 +550,13 @@ def write_report(
     bootstrap_samples: int = 2000,
     seed: int = 0,
     only_seeds: Sequence[int] | None = None,
+    matched_seeds: bool = False,
 ) -> list[Path]:
     """Write the report of ``study_dir`` into ``out_dir`` and return the paths written (a file whose data is absent
     is not written). ``main_variants``: Table 1's columns in order, default :data:`MAIN_VARIANTS` present.
-    ``only_seeds``: report these seeds' runs only, e.g. the seeds every variant has finished while a study runs."""
+    ``only_seeds``: report these seeds' runs only, e.g. the seeds every variant has finished while a study runs.
+    ``matched_seeds``: per task, Table 1, the curves, the Q bias and the IQM use only the seeds every variant of
+    the task has (:func:`matched_seed_runs`); the runs left out are named in ``summary.md`` and stay in ``runs.csv``."""
     runs = load_study(study_dir)
     if only_seeds is not None:
         wanted = set(only_seeds)
@@ -542,6 +566,13 @@ def write_report(
     present = {run.variant for run in runs}
     variants = [variant for variant in (main_variants or MAIN_VARIANTS) if variant in present]
     main = [run for run in runs if run.variant in variants]
+    left_out = []
+    if matched_seeds:
+        kept = matched_seed_runs(main)
+        left_out = [run for run in main if run not in kept]
+        main = kept
+    for run in left_out:
+        print(f"left out of the tables: {run.variant} {run.env} seed {run.seed} (not every variant has this seed)")
     written = []
     if main:
         rows = table_rows(main, variants)
@@ -566,7 +597,7 @@ def write_report(
     if runs:
         written.append(_write_csv(out_dir / "runs.csv", run_rows(runs)))
     if main:
-        written.append(_write_summary(runs, aggregate, written, out_dir))
+        written.append(_write_summary(runs, aggregate, written, out_dir, left_out))
     for path in written:
         print(f"wrote {path}")
     return written
