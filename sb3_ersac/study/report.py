@@ -173,7 +173,7 @@ def format_table(rows: list[dict], variants: list[str], statistic: str = "") -> 
 
     def text(row: dict) -> str:
         steps = "-".join(_short_steps(int(n)) for n in row["n_timesteps"].split("-"))
-        seeds = f"{row['n_seeds']} seed{'s' if row['n_seeds'] > 1 else ''}"
+        seeds = _count(row["n_seeds"], "seed")
         spread = _spread(row[statistic + "std"], row["n_seeds"])
         return f"{row[statistic + 'mean']:.1f}{spread} ({seeds}, {steps} steps)"
 
@@ -381,6 +381,11 @@ def format_eta_ablation(rows: list[dict], statistic: str = "") -> str:
     )
 
 
+def _count(n: int, noun: str) -> str:
+    """'1 seed', '3 seeds'."""
+    return f"{n} {noun}{'' if n == 1 else 's'}"
+
+
 def _seeds_label(seeds: str) -> str:
     """'0 1 2' -> '0-2'; seeds that are not a run of consecutive integers stay listed."""
     numbers = [int(seed) for seed in seeds.split()]
@@ -428,7 +433,7 @@ def _write_aggregate(rows: list[dict], out_dir: Path) -> list[Path]:
         low = np.nan_to_num(centre - np.array([row["ci_low"] for row in shown]))
         high = np.nan_to_num(np.array([row["ci_high"] for row in shown]) - centre)
         axes.errorbar(centre, y, xerr=[low, high], fmt="o", capsize=4)
-        axes.set_yticks(y, [f"{row['variant']} ({row['n_runs']} run{'s' if row['n_runs'] > 1 else ''})" for row in shown])
+        axes.set_yticks(y, [f"{row['variant']} ({_count(row['n_runs'], 'run')})" for row in shown])
         axes.set_xlim(-0.05, 1.05)
         axes.set_title(task.replace("+", " + "), fontsize=10)
         axes.grid(alpha=0.3, axis="x")
@@ -443,7 +448,8 @@ def _write_curves(rows: list[dict], env: str, out_dir: Path) -> list[Path]:
         curve = [row for row in rows if row["variant"] == variant]
         timesteps = [row["timestep"] for row in curve]
         mean, std = np.array([row["mean"] for row in curve]), np.array([row["std"] for row in curve])
-        (line,) = axes.plot(timesteps, mean, marker="o", markersize=3, label=f"{variant} ({curve[0]['n_seeds']} seeds)")
+        label = f"{variant} ({_count(curve[0]['n_seeds'], 'seed')})"
+        (line,) = axes.plot(timesteps, mean, marker="o", markersize=3, label=label)
         axes.fill_between(timesteps, mean - std, mean + std, color=line.get_color(), alpha=0.2)
     axes.set_xlabel("environment steps")
     axes.set_ylabel("mean evaluation reward (± std over seeds)")
@@ -464,7 +470,7 @@ def _write_qbias(rows: list[dict], out_dir: Path) -> list[Path]:
             for axes, key in ((raw, "bias"), (normalized, "normalized")):
                 mean = np.array([row[f"{key}_mean"] for row in curve])
                 std = np.array([row[f"{key}_std"] for row in curve])
-                (line,) = axes.plot(timesteps, mean, label=f"{variant} ({curve[0]['n_seeds']} seeds)")
+                (line,) = axes.plot(timesteps, mean, label=f"{variant} ({_count(curve[0]['n_seeds'], 'seed')})")
                 axes.fill_between(timesteps, mean - std, mean + std, color=line.get_color(), alpha=0.2)
         raw.set_title(f"{env}: Q(s, a) - Monte-Carlo return")
         normalized.set_title("bias / max(|MC return|, 10)")
