@@ -575,7 +575,9 @@ def write_report(
     left_out = []
     if matched_seeds:
         kept = matched_seed_runs(main)
-        left_out = [run for run in main if run not in kept]
+        # by folder: StudyRun's dataclass equality would compare the evaluation arrays
+        kept_folders = {run.path for run in kept}
+        left_out = [run for run in main if run.path not in kept_folders]
         main = kept
     for run in left_out:
         print(f"left out of the tables: {run.variant} {run.env} seed {run.seed} (not every variant has this seed)")
