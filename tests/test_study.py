@@ -15,6 +15,7 @@ from stable_baselines3.common.env_util import make_vec_env
 pytest.importorskip("rl_zoo3")
 
 import sb3_ersac  # noqa: E402
+from sb3_ersac.study.__main__ import main  # noqa: E402
 from sb3_ersac.study.report import write_report  # noqa: E402
 from sb3_ersac.study.runner import _Lock, mean_reward_scale, parse_seeds, parse_variant, plan, run_study  # noqa: E402
 from sb3_ersac.study.wrappers import ScaleReward  # noqa: E402
@@ -97,6 +98,17 @@ def test_finished_runs_are_skipped(tiny_study, capsys):
     assert run_study(specs, study, workers=2, extra_params=PARAMS) == []
     assert "3 already finished, 0 to train" in capsys.readouterr().out
     assert [(spec.folder(study) / "run.json").stat().st_mtime_ns for spec in specs] == stamps
+
+
+def test_status_lists_what_is_missing(tiny_study, capsys):
+    study, _ = tiny_study
+    grid = ["--algos", "td3", "--envs", "Pendulum-v1", "-n", "400", "--eval-freq", "200", "--eval-episodes", "2"]
+    grid += ["--bias-freq", "200", "--study-dir", str(study)]
+    assert main(["status", *grid, "--seeds", "0"]) == 0
+    assert capsys.readouterr().out.strip().endswith("1 of 1 runs finished in " + str(study) + "; nothing is missing.")
+    assert main(["status", *grid, "--seeds", "0-1"]) == 0
+    out = capsys.readouterr().out
+    assert "1 of 2 runs finished" in out and "td3 Pendulum-v1 seed 1 (400 steps)" in out and "Pendulum-v1 seed 0" not in out
 
 
 def test_finished_runs_with_other_settings_are_refused(tiny_study):

@@ -80,7 +80,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(str(error))
     todo = missing(specs, args.study_dir)
     if args.command == "status" or args.dry_run:
-        print(f"{len(specs) - len(todo)} of {len(specs)} runs finished in {args.study_dir}; missing:")
+        tail = "; missing:" if todo else "; nothing is missing."
+        print(f"{len(specs) - len(todo)} of {len(specs)} runs finished in {args.study_dir}{tail}")
         for spec in todo:
             print(f"  {spec.label} ({spec.n_timesteps} steps)")
         if todo and args.command == "status":
