@@ -79,6 +79,10 @@ def test_exact_critic_has_zero_bias():
     shifted = measure_q_bias(model, env, n_states=20, max_steps_per_episode=5, seed=0)
     assert shifted.mean == pytest.approx(2.0, abs=1e-5)
     assert shifted.normalized == pytest.approx(0.2, abs=1e-5)
+    # REDQ's: +2 over the mean |G| of the same states, and no spread since the offset is the same everywhere
+    redq_mean, redq_std = shifted.redq_normalized
+    assert redq_mean == pytest.approx(2.0 / np.abs(shifted.mc_returns).mean(), rel=1e-5)
+    assert redq_std == pytest.approx(0.0, abs=1e-5)
 
 
 def test_twin_critics_use_the_minimum():

@@ -59,6 +59,14 @@ class QBias:
         """Mean of ``bias / max(|MC return|, 10)``: comparable across tasks of different reward scales."""
         return float(np.mean((self.q_values - self.mc_returns) / np.maximum(np.abs(self.mc_returns), 10.0)))
 
+    @property
+    def redq_normalized(self) -> tuple[float, float]:
+        """REDQ's normalisation (DESIGN.md section 7): per-state bias over the mean ``|MC return|`` of the
+        same states; its mean and its std over the states."""
+        scale = max(float(np.mean(np.abs(self.mc_returns))), 1e-8)
+        per_state = (self.q_values - self.mc_returns) / scale
+        return float(np.mean(per_state)), float(np.std(per_state))
+
 
 def _is_soft(model: BaseAlgorithm) -> bool:
     if isinstance(model, SAC):
@@ -141,9 +149,10 @@ class QBiasCallback(BaseCallback):
     """Every ``eval_freq`` env steps, log the critic's bias on fresh episodes (DESIGN.md section 7).
 
     Logged under ``bias/``: ``mean`` (Q - MC return), ``normalized`` (mean of bias / max(|MC return|, 10)),
-    ``q_mean``, ``mc_return_mean``, ``n_states``, ``n_episodes``. The episodes run on a separate copy of the
-    training task (its spec without
-    the wrappers, so no reward wrapper changes the return), seeded from ``seed`` so every measurement sees new starts.
+    ``q_mean``, ``mc_return_mean``, ``mc_return_abs_mean``, ``redq_normalized`` and ``redq_normalized_std`` (REDQ's:
+    per-state bias over the mean |MC return|, its mean and std), ``n_states``, ``n_episodes``. The episodes run
+    on a separate copy of the training task (its spec without the wrappers, so no reward wrapper changes the
+    return), seeded from ``seed`` so every measurement sees new starts.
     For ERSAC, the MC return is that of the env reward, while its critic is trained on ``r + eta r^p``:
     compare ``q_mean`` across algorithms with that in mind.
 
@@ -203,6 +212,10 @@ class QBiasCallback(BaseCallback):
             self.logger.record("bias/normalized", bias.normalized)
             self.logger.record("bias/q_mean", float(bias.q_values.mean()))
             self.logger.record("bias/mc_return_mean", float(bias.mc_returns.mean()))
+            self.logger.record("bias/mc_return_abs_mean", float(np.abs(bias.mc_returns).mean()))
+            redq_mean, redq_std = bias.redq_normalized
+            self.logger.record("bias/redq_normalized", redq_mean)
+            self.logger.record("bias/redq_normalized_std", redq_std)
             self.logger.record("bias/n_states", len(bias.q_values))
             self.logger.record("bias/n_episodes", bias.n_episodes)
             if self.verbose:
