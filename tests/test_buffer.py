@@ -62,9 +62,10 @@ def reference_trajectory(slot, labels, steps, n_cols, capacity, length, cut_labe
 def filled():
     env = gym.make("Pendulum-v1")
     buffer = EpisodicReplayBuffer(
-        500, env.observation_space, env.action_space, device="cpu", n_envs=2, eta=ETA, gamma=GAMMA, seed=0
+        1000, env.observation_space, env.action_space, device="cpu", n_envs=2, eta=ETA, gamma=GAMMA, seed=0
     )
-    labels, steps = fill_from_env(buffer, 650)  # 650 rows per column: the ring wraps, 3 episodes per column
+    # SB3 keeps 1000 // 2 = 500 rows per column; 650 rows per column: the ring wraps, 3 episodes per column
+    labels, steps = fill_from_env(buffer, 650)
     return buffer, labels, steps
 
 
@@ -96,7 +97,7 @@ def test_sampled_rewards_are_r_plus_eta_times_past_reward(filled):
         past_returns.append(returns)
         distances.append(dist)
     distances = np.array(distances)
-    temperature = distances.mean()  # every query has K valid neighbours here
+    temperature = distances.mean(1, keepdims=True)  # per query; every query has K valid neighbours here
     weights = np.exp(-distances / temperature)
     weights /= weights.sum(1, keepdims=True)
     past_reward = (weights * np.array(past_returns)).sum(1)
@@ -153,7 +154,7 @@ def test_eta_zero_without_past_state_returns_stock_samples(filled):
     buffer, _, _ = filled
     env = gym.make("Pendulum-v1")
     plain = EpisodicReplayBuffer(
-        500, env.observation_space, env.action_space, device="cpu", n_envs=2, eta=0.0, use_past_state=False
+        1000, env.observation_space, env.action_space, device="cpu", n_envs=2, eta=0.0, use_past_state=False
     )
     fill_from_env(plain, 50)
     np.random.seed(3)
@@ -178,7 +179,7 @@ def test_neighbor_cache_gives_the_same_batches_as_brute_force(filled):
     buffer, _, _ = filled
     env = gym.make("Pendulum-v1")
     brute = EpisodicReplayBuffer(
-        500, env.observation_space, env.action_space, device="cpu", n_envs=2, eta=ETA, seed=0, use_neighbor_cache=False
+        1000, env.observation_space, env.action_space, device="cpu", n_envs=2, eta=ETA, seed=0, use_neighbor_cache=False
     )
     fill_from_env(brute, 650)
     assert brute.memory.cached_keys == () and buffer.memory.cached_keys == ("state", "state_action")

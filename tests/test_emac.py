@@ -130,13 +130,17 @@ def brute_force_q_mem(model, rewards, dones, slots, include_self, temperature):
     index, distance = np.array(index), np.array(distance)
     g = returns[index]
     valid = ~np.isnan(g)
-    temp = np.sum(np.where(valid, distance, 0)) / valid.sum() if temperature == "batch" else 1 / math.sqrt(4)
+    if temperature == "query":  # per row, the mean of its own valid distances
+        temp = np.sum(np.where(valid, distance, 0), 1, keepdims=True) / np.maximum(valid.sum(1, keepdims=True), 1)
+        temp = np.where(temp > 0, temp, 1.0)
+    else:
+        temp = 1 / math.sqrt(4)
     raw = np.where(valid, np.exp(-distance / temp), 0.0)
     weights = raw / np.maximum(raw.sum(1, keepdims=True), 1e-30)
     return (weights * np.nan_to_num(g)).sum(1), valid.any(1), index
 
 
-@pytest.mark.parametrize("include_self,temperature,n_neighbors", [(True, "emac", 2), (False, "emac", 2), (True, "batch", 3)])
+@pytest.mark.parametrize("include_self,temperature,n_neighbors", [(True, "emac", 2), (False, "emac", 2), (True, "query", 3)])
 def test_q_mem_matches_a_numpy_brute_force(include_self, temperature, n_neighbors):
     model, rewards, dones, _ = collect(120, include_self=include_self, temperature=temperature, n_neighbors=n_neighbors)
     buffer = model.replay_buffer

@@ -198,12 +198,12 @@ def test_projections_are_seeded_gaussians_with_variance_one_over_m():
 
 def numpy_weights(dist, valid, weighting, temperature=None):
     out = np.zeros_like(dist)
-    if weighting == "softmin":
-        temp = temperature if temperature is not None else dist[valid].mean()
     for b in range(dist.shape[0]):
         v = valid[b]
         if not v.any():
             continue
+        # DESIGN.md section 1: the default temperature is the query's own mean neighbour distance
+        temp = temperature if temperature is not None else dist[b, v].mean()
         if weighting == "uniform":
             w = np.ones(v.sum())
         elif weighting == "inverse":
@@ -233,6 +233,15 @@ def test_default_softmin_temperature_makes_weights_scale_free():
     valid = th.ones_like(dist, dtype=th.bool)
     assert th.allclose(neighbor_weights(dist, valid), neighbor_weights(dist * 1000, valid))
     assert neighbor_weights(dist, valid)[0, 0] > 0.55  # not uniform, as an untempered softmin would be
+
+
+def test_default_softmin_weights_of_a_query_do_not_depend_on_the_batch():
+    rng = np.random.default_rng(3)
+    dist = th.as_tensor(rng.uniform(0.001, 0.2, size=(4, 2)), dtype=th.float32)
+    valid = th.ones_like(dist, dtype=th.bool)
+    together = neighbor_weights(dist, valid)
+    for b in range(4):
+        th.testing.assert_close(neighbor_weights(dist[b : b + 1], valid[b : b + 1])[0], together[b])
 
 
 def test_unknown_weighting_is_refused():
@@ -298,7 +307,7 @@ def test_deferred_cache_rebuild_equals_incremental_updates():
     state = rng.bit_generator.state
     fill_random(incremental, 90, rng)
     rng.bit_generator.state = state
-    with bulk.deferred_cache_updates(block_size=7):
+    with bulk.deferred_cache_updates():
         fill_random(bulk, 90, rng)
     slots = th.arange(bulk.n_slots)
     assert th.equal(incremental.slot_neighbors(slots, "state").index, bulk.slot_neighbors(slots, "state").index)

@@ -117,7 +117,7 @@ class EpisodicReplayBuffer(MemoryReplayBuffer):
         ``trajectory_length``; ``"episode"`` uses the full discounted return of the neighbour's
         episode, known once that episode has ended (neighbours of open episodes count as invalid)
     :param neighbor_weighting: ``"softmin"``, ``"inverse"`` or ``"uniform"``
-    :param temperature: Softmin temperature; ``None`` uses the batch's mean neighbour distance
+    :param temperature: Softmin temperature; ``None`` uses, per query, the mean of its own neighbour distances
     :param reward_key: ``"state_action"`` (paper) retrieves ``r^p`` with ``P_sa [s; a]``;
         ``"state"`` reuses the state-key neighbours
     :param use_past_state: Append the past-state block to the observations (False: expanded reward only)
@@ -184,9 +184,11 @@ class EpisodicReplayBuffer(MemoryReplayBuffer):
             if self.eta != 0:
                 needed.add(reward_key)
             cached_keys = tuple(sorted(needed))
+        # SB3 keeps buffer_size // n_envs rows: the memory has the same rows, so successors and ring wraps agree.
         self.memory = EpisodicMemory(
-            buffer_size, n_envs, obs_dim, self.action_dim, key_dim, gamma, seed, self.device, self.n_neighbors, cached_keys
-        )
+            self.buffer_size, n_envs, obs_dim, self.action_dim, key_dim, gamma, seed, self.device, self.n_neighbors,
+            cached_keys,
+        )  # fmt: skip
         self.layout = PastBlockLayout(obs_dim, self.action_dim, self.n_neighbors, self.trajectory_length)
         self._stats: dict[str, float] = {}
         self._n_stats = 0

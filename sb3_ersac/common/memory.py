@@ -20,21 +20,18 @@ from typing import Literal
 
 import torch as th
 
+from sb3_ersac.common.knn import CellIndex, Exclusion, k_nearest, sort_neighbors
+
 WEIGHTINGS = ("softmin", "inverse", "uniform")
 KeyName = Literal["state", "state_action"]
 
-# Candidates kept by the fast (matrix-product) distance before the exact re-ranking. The
-# expansion |k|^2 - 2 q.k loses digits when keys are far from the origin and neighbours are
-# close; re-ranking a few more candidates than needed with exact differences makes the final
-# K the true nearest ones unless more than this many candidates are within float32 error.
-_RERANK_MARGIN = 8
-# Upper bound on the elements of one (queries x candidates) score block.
-_BLOCK_ELEMENTS = 1 << 22
 # Cached lists hold K + this many neighbours, so a list that loses entries to overwrites
 # still holds its exact K nearest and needs a new search only rarely.
 _CACHE_SLACK = 2
 # The NEC kernel 1 / (d^2 + delta).
 _INVERSE_DELTA = 1e-3
+# The per-slot tables that hold what was stored (saved, loaded and relaid together).
+_STORED = ("observations", "actions", "rewards", "episode", "step", "episode_return", "state_keys", "state_action_keys")
 
 
 @dataclass
@@ -69,7 +66,9 @@ class EpisodicMemory:
     :param device: where every tensor lives (the model's device)
     :param n_neighbors: K of the neighbour cache
     :param cached_keys: keys whose per-slot K-nearest lists are kept up to date on every write,
-        so sampling reads them instead of searching (``()``: always search by brute force)
+        so sampling reads them instead of searching, and whose searches go through a
+        :class:`~sb3_ersac.common.knn.CellIndex` (``()``: always search by brute force)
+    :param index_kwargs: options of the cell indexes (``cell_size``, ``min_keys``, ``probe``)
     """
 
     def __init__(
@@ -84,6 +83,7 @@ class EpisodicMemory:
         device: th.device | str = "cpu",
         n_neighbors: int = 2,
         cached_keys: tuple[KeyName, ...] = (),
+        index_kwargs: dict | None = None,
     ) -> None:
         self.capacity = capacity
         self.n_columns = n_columns
@@ -113,19 +113,21 @@ class EpisodicMemory:
         self.n_rows_written = 0  # rows [0, n_rows_written) hold data: the ring fills in order
 
         # Per slot, its nearest slots under the sampling exclusions (own slot and own episode's
-        # later slots), sorted by distance, index -1 / distance inf past the end; and a bound:
-        # every eligible slot nearer than it is in the list. The first K are the exact K nearest
-        # while the list holds at least K entries.
+        # later slots), sorted by distance then slot, index -1 / distance inf past the end; and a
+        # bound: every eligible slot nearer than it is in the list. The first K are the exact K
+        # nearest while the list holds at least K entries.
         self.n_neighbors = n_neighbors
         self.cached_keys = tuple(cached_keys)
         n_slots, length = capacity * n_columns, n_neighbors + _CACHE_SLACK
         self.cache_index = {key: th.full((n_slots, length), -1, dtype=th.long, **kw) for key in self.cached_keys}
         self.cache_distance = {key: th.full((n_slots, length), math.inf, **kw) for key in self.cached_keys}
         self.cache_bound = {key: th.full((n_slots,), math.inf, **kw) for key in self.cached_keys}
-        # 0.5 ((1 - eps) |k|^2 - bound^2): slot j enters this list if q.k >= threshold + 0.5 (1 - eps) |q|^2,
-        # i.e. |q - k|^2 <= bound^2 with a margin above the float32 error of the expansion.
-        self.cache_threshold = {key: th.full((n_slots,), -math.inf, **kw) for key in self.cached_keys}
-        self.key_norms = {key: th.zeros(n_slots, **kw) for key in ("state", "state_action")}  # |k|^2
+        # The search index of each cached key, and per cell of it the largest bound of its members'
+        # lists (kept an upper bound: raised when a bound grows, recomputed when the cells are refitted).
+        index_kwargs = {"seed": int(seed), **(index_kwargs or {})}
+        self.indexes = {key: CellIndex(self._key_table(key), **index_kwargs) for key in self.cached_keys}
+        self._cell_bound = {key: th.full((0,), math.inf, **kw) for key in self.cached_keys}
+        self._cell_fits = {key: -1 for key in self.cached_keys}
         self._cache_deferred = False
 
         self.open_episode = th.arange(n_columns, dtype=th.long)  # per column, on the CPU
@@ -169,12 +171,9 @@ class EpisodicMemory:
             old_keys = {key: self._key_table(key)[written].clone() for key in self.cached_keys}
         self.state_keys[row, columns] = self.state_key(observations)
         self.state_action_keys[row, columns] = self.state_action_key(observations, actions)
-        for key in ("state", "state_action"):
-            new_keys = self._key_table(key)[written]
-            self.key_norms[key][written] = (new_keys * new_keys).sum(1)
         self.n_rows_written = max(self.n_rows_written, row + 1)
         if not self._cache_deferred:
-            self._update_neighbor_cache(row, observations.shape[0], old_keys)
+            self._update_neighbor_cache(written, old_keys)
 
         self.open_step[columns] += 1
         for column in th.nonzero(episode_ends.cpu(), as_tuple=False).flatten().tolist():
@@ -227,55 +226,24 @@ class EpisodicMemory:
         exclude_episode: th.Tensor | None = None,
         exclude_from_step: th.Tensor | None = None,
     ) -> Neighbors:
-        """Exact L2 k-NN of ``queries`` ``(B, key_dim)`` over the stored keys, by brute force.
+        """Exact L2 k-NN of ``queries`` ``(B, key_dim)`` over the stored keys.
 
         A slot of episode ``exclude_episode[b]`` at step ``>= exclude_from_step[b]`` is not a
         candidate for query ``b`` (the query's own slot and its episode's future). Exclusions
-        are applied before the K nearest are chosen.
+        are applied before the K nearest are chosen; ties go to the lower slot index. Searched
+        through the key's index where it has one, else by brute force over every stored key
+        (the reference the index is tested against).
         """
-        batch = queries.shape[0]
-        keys = self.keys(key)
-        n = keys.shape[0]
-        n_keep = min(k + _RERANK_MARGIN, n)
-        best_score = th.full((batch, n_keep), math.inf, device=self.device)
-        best_index = th.zeros((batch, n_keep), dtype=th.long, device=self.device)
-        episode = self.episode.view(-1)[:n]
-        step = self.step.view(-1)[:n]
-        norms = self.key_norms[key][:n]
-        block = max(1, _BLOCK_ELEMENTS // max(batch, 1))
-        for start in range(0, n, block):
-            stop = min(start + block, n)
-            # |k|^2 - 2 q.k orders candidates as |q - k|^2 does; used only to shortlist.
-            score = th.addmm(norms[start:stop].unsqueeze(0), queries, keys[start:stop].T, alpha=-2.0)
-            if exclude_episode is not None:
-                own = episode[start:stop].unsqueeze(0) == exclude_episode.unsqueeze(1)
-                later = step[start:stop].unsqueeze(0) >= exclude_from_step.unsqueeze(1)
-                score = score.masked_fill(own & later, math.inf)
-            top = th.topk(score, min(n_keep, stop - start), dim=1, largest=False)
-            if start == 0:
-                best_score, best_index = top.values, top.indices
-            else:
-                score = th.cat([best_score, top.values], dim=1)
-                index = th.cat([best_index, top.indices + start], dim=1)
-                best_score, order = th.topk(score, n_keep, dim=1, largest=False)
-                best_index = th.gather(index, 1, order)
-
-        shortlisted = th.isfinite(best_score)
-        if n_keep < k:  # fewer stored slots than K
-            pad = k - n_keep
-            best_index = th.cat([best_index, th.zeros((batch, pad), dtype=th.long, device=self.device)], dim=1)
-            shortlisted = th.cat([shortlisted, th.zeros((batch, pad), dtype=th.bool, device=self.device)], dim=1)
-        chosen = self._with_exact_distances(queries, key, best_index, shortlisted)
-        return Neighbors(index=chosen.index[:, :k], distance=chosen.distance[:, :k], valid=chosen.valid[:, :k])
-
-    def _with_exact_distances(self, queries: th.Tensor, key: KeyName, index: th.Tensor, valid: th.Tensor) -> Neighbors:
-        """Exact ``|q - k|`` of chosen slots, sorted; the one path for cached and searched lists."""
-        index = index.masked_fill(~valid, 0)
-        distance = (self._key_table(key)[index] - queries.unsqueeze(1)).norm(dim=-1).masked_fill(~valid, math.inf)
-        distance, order = th.sort(distance, dim=1, stable=True)
-        index = th.gather(index, 1, order)
-        valid = th.isfinite(distance)
-        return Neighbors(index=index.masked_fill(~valid, 0), distance=distance, valid=valid)
+        exclusion = None
+        if exclude_episode is not None:
+            exclusion = Exclusion(self.episode.view(-1), self.step.view(-1), exclude_episode, exclude_from_step)
+        if key in self.indexes:
+            index, distance = self.indexes[key].search(queries, k, exclusion)
+        else:
+            every = th.arange(self.n_slots, device=self.device)
+            index, distance = k_nearest(self._key_table(key), queries, every, k, exclusion)
+        valid = index >= 0
+        return Neighbors(index=index.clamp_min(0), distance=distance, valid=valid)
 
     def slot_neighbors(self, slots: th.Tensor, key: KeyName) -> Neighbors:
         """The K nearest of stored slots (flat indices), excluding each slot and its episode's
@@ -317,58 +285,58 @@ class EpisodicMemory:
             neighbors.valid[missing] = searched.valid
         return neighbors
 
-    def _update_neighbor_cache(self, row: int, n_written: int, old_keys: dict[KeyName, th.Tensor] | None) -> None:
-        """Keep every cached list exact after writing ``n_written`` slots of ``row``.
+    def _update_neighbor_cache(self, new: th.Tensor, old_keys: dict[KeyName, th.Tensor] | None) -> None:
+        """Keep every cached list exact after writing the slots ``new`` (old keys ``old_keys`` if overwritten).
 
-        Overwritten slots (whose keys were ``old_keys``) leave the lists that held them (a list
-        left with fewer than K is searched again). Each new slot gets its own list from one pass
-        over the stored keys (it has no later slot yet, so only itself is excluded), and enters
-        the lists whose bound it beats, except those of its own episode's earlier slots (it is
-        their future). The same pass finds the lists that held the overwritten slots.
+        Overwritten slots leave the lists that held them (a list left with fewer than K is searched
+        again); the index then moves the slots to their new cells. Each new slot gets its own list
+        (it has no later slot yet, so only itself is excluded) and enters the lists whose bound it
+        beats, except those of its own episode's earlier slots (it is their future). Both list
+        searches go through the key's index, so a write reads a few cells, not the whole memory.
         """
-        k, n = self.n_neighbors, self.n_slots
-        length = k + _CACHE_SLACK
-        new = th.arange(row * self.n_columns, row * self.n_columns + n_written, device=self.device)
-        episode = self.episode.view(-1)[:n]
+        episode, step = self.slot_meta(new)
         for key in self.cached_keys:
-            keys = self.keys(key)
-            queries = keys[new]
-            norms = self.key_norms[key][:n]
-            if old_keys is None:
-                dots = queries @ keys.T  # (n_written, n)
-            else:
-                old = old_keys[key]
-                both = th.cat([old, queries]) @ keys.T
-                self._drop_from_lists(key, new, old, both[:n_written], n)
-                dots = both[n_written:]
+            index = self.indexes[key]
+            index.update(new, self.n_slots)
+            self._sync_cell_bound(key)
+            if old_keys is not None:
+                for j in range(new.numel()):
+                    self._drop_from_lists(key, new[j], old_keys[key][j])
+            keys = self._key_table(key)
+            self._search_lists(key, new, episode, step)
+            for j in range(new.numel()):
+                rows, distance = index.within(keys[new[j]], self.cache_bound[key], self._cell_bound[key])
+                # strictly nearer than the bound; not its own episode's earlier slots, nor this write's slots
+                keep = (distance < self.cache_bound[key][rows]) & (self.episode.view(-1)[rows] != episode[j])
+                keep &= (rows.unsqueeze(1) != new).all(1)
+                if bool(keep.any()):
+                    self._insert(key, rows[keep], new[j], distance[keep])
 
-            n_keep = min(length + 1 + _RERANK_MARGIN, n)
-            shortlist = th.topk(norms.unsqueeze(0) - 2 * dots, n_keep, dim=1, largest=False).indices
-            exact = (keys[shortlist] - queries.unsqueeze(1)).norm(dim=-1)
-            exact = exact.masked_fill(shortlist == new.unsqueeze(1), math.inf)  # not its own neighbour
-            exact, order = th.sort(exact, dim=1, stable=True)
-            shortlist = th.gather(shortlist, 1, order)
-            found = min(length, n_keep)
-            listed = th.full((n_written, length), -1, dtype=th.long, device=self.device)
-            listed_distance = th.full((n_written, length), math.inf, device=self.device)
-            listed[:, :found] = shortlist[:, :found].masked_fill(~th.isfinite(exact[:, :found]), -1)
-            listed_distance[:, :found] = exact[:, :found]
-            self.cache_index[key][new] = listed
-            self.cache_distance[key][new] = listed_distance
-            # every slot nearer than the (L+1)-th is listed; inf when all eligible slots are
-            self.cache_bound[key][new] = exact[:, length] if n_keep > length else math.inf
-            self._refresh_threshold(key, new)
+    def _search_lists(self, key: KeyName, slots: th.Tensor, episode: th.Tensor, step: th.Tensor) -> None:
+        """Search the lists of ``slots`` afresh (their episode from their own step on excluded)."""
+        length = self.n_neighbors + _CACHE_SLACK
+        found = self.nearest(self._key_table(key)[slots], key, length + 1, episode, step)
+        index = found.index.masked_fill(~found.valid, -1)
+        self.cache_index[key][slots] = index[:, :length]
+        self.cache_distance[key][slots] = found.distance[:, :length]
+        self.cache_bound[key][slots] = found.distance[:, length]
+        self._raise_cell_bound(key, slots)
 
-            candidate = self._within_bounds(key, dots, norms[new], n)
-            for j in range(n_written):
-                rows = th.nonzero(candidate[j]).squeeze(1)
-                # not its own episode's earlier slots (it is their future), nor this row's new slots
-                rows = rows[(episode[rows] != episode[new[j]]) & (rows.unsqueeze(1) != new).all(1)]
-                if rows.numel():
-                    self._insert(key, rows, new[j], (keys[rows] - queries[j]).norm(dim=-1))
+    def _sync_cell_bound(self, key: KeyName) -> None:
+        index = self.indexes[key]
+        if index.fits != self._cell_fits[key]:  # new cells: recompute their largest bounds
+            self._cell_bound[key] = index.cell_maximum(self.cache_bound[key])
+            self._cell_fits[key] = index.fits
+
+    def _raise_cell_bound(self, key: KeyName, slots: th.Tensor) -> None:
+        index = self.indexes[key]
+        if index.active:
+            cells = index.cell_of[slots]
+            placed = cells >= 0
+            self._cell_bound[key].scatter_reduce_(0, cells[placed], self.cache_bound[key][slots][placed], reduce="amax")
 
     @contextmanager
-    def deferred_cache_updates(self, block_size: int = 512) -> Iterator[None]:
+    def deferred_cache_updates(self) -> Iterator[None]:
         """Write many transitions without maintaining the cache, then rebuild it in one pass of
         batched searches (for pre-filling a large memory: far cheaper than one update per write)."""
         self._cache_deferred = True
@@ -376,73 +344,61 @@ class EpisodicMemory:
             yield
         finally:
             self._cache_deferred = False
-            self.rebuild_neighbor_cache(block_size)
+            self.rebuild_neighbor_cache()
 
-    def rebuild_neighbor_cache(self, block_size: int = 512) -> None:
-        """Recompute every cached list by brute-force search."""
-        length = self.n_neighbors + _CACHE_SLACK
+    def rebuild_neighbor_cache(self) -> None:
+        """Refit every index and search every cached list afresh, one cell's slots at a time."""
         for key in self.cached_keys:
-            for start in range(0, self.n_slots, block_size):
-                rows = th.arange(start, min(start + block_size, self.n_slots), device=self.device)
-                episode, step = self.slot_meta(rows)
-                found = self.nearest(self._key_table(key)[rows], key, length + 1, episode, step)
-                self.cache_index[key][rows] = found.index[:, :length].masked_fill(~found.valid[:, :length], -1)
-                self.cache_distance[key][rows] = found.distance[:, :length]
-                self.cache_bound[key][rows] = found.distance[:, length]
-                self._refresh_threshold(key, rows)
+            index = self.indexes[key]
+            index.n_keys = self.n_slots
+            if self.n_slots >= index.min_keys:
+                index.fit()
+            self.cache_bound[key].fill_(math.inf)
+            self._cell_bound[key] = th.full((index.members.shape[0],), math.inf, device=self.device)
+            self._cell_fits[key] = index.fits
+            if index.active:
+                groups = [index.members[cell][: int(index.count[cell])] for cell in range(index.members.shape[0])]
+            else:
+                groups = list(th.arange(self.n_slots, device=self.device).split(512))
+            for slots in groups:
+                slots = slots[slots >= 0]
+                if slots.numel():
+                    self._search_lists(key, slots, *self.slot_meta(slots))
+            self._cell_bound[key] = index.cell_maximum(self.cache_bound[key])
 
-    def _within_bounds(self, key: KeyName, dots: th.Tensor, query_norms: th.Tensor, n: int) -> th.Tensor:
-        """``(queries, n)``: whether each query key may lie within each list's bound, from the queries'
-        dot products with the stored keys and their squared norms (a superset: see cache_threshold)."""
-        return dots >= self.cache_threshold[key][:n].unsqueeze(0) + 0.5 * (1 - 1e-5) * query_norms.unsqueeze(1)
-
-    def _refresh_threshold(self, key: KeyName, rows: th.Tensor) -> None:
-        bound = self.cache_bound[key][rows]
-        self.cache_threshold[key][rows] = 0.5 * ((1 - 1e-5) * self.key_norms[key][rows] - bound.square()) - 1e-12
-
-    def _drop_from_lists(self, key: KeyName, slots: th.Tensor, old_keys: th.Tensor, old_dots: th.Tensor, n: int) -> None:
-        """Remove overwritten ``slots`` (their keys were ``old_keys``, with ``old_dots`` their dot
-        products with the stored keys) from every list; search again where fewer than K remain."""
+    def _drop_from_lists(self, key: KeyName, slot: th.Tensor, old_key: th.Tensor) -> None:
+        """Remove the overwritten ``slot`` (whose key was ``old_key``) from every list; search again
+        where fewer than K remain. A list holds only entries within its bound, so the lists that can
+        hold the slot are those whose bound the old key is within."""
         index, distance, bound = self.cache_index[key], self.cache_distance[key], self.cache_bound[key]
-        # Listed entries are never farther than their list's bound, so only lists whose bound the old
-        # key is within can hold it: the insertion test, applied to the old key, with the same margin.
-        within = self._within_bounds(key, old_dots, (old_keys * old_keys).sum(1), n)
-        rows = th.nonzero(within.any(0) if within.shape[0] > 1 else within[0]).squeeze(1)
-        held = (index[rows].unsqueeze(-1) == slots).any(-1)  # (rows, length)
+        rows, _ = self.indexes[key].within(old_key, bound, self._cell_bound[key])
+        held = index[rows] == slot  # (rows, length)
         hit = held.any(1)
         rows, held = rows[hit], held[hit]
         if rows.numel() == 0:
             return
-        keep = ~held
-        # Stable sort on "dropped" moves the kept entries forward in their distance order.
-        order = th.sort((~keep).to(th.uint8), dim=1, stable=True).indices
-        index[rows] = th.gather(index[rows].masked_fill(~keep, -1), 1, order)
-        distance[rows] = th.gather(distance[rows].masked_fill(~keep, math.inf), 1, order)
+        # Stable sort on "dropped" moves the kept entries forward in their order.
+        order = th.sort(held.to(th.uint8), dim=1, stable=True).indices
+        index[rows] = th.gather(index[rows].masked_fill(held, -1), 1, order)
+        distance[rows] = th.gather(distance[rows].masked_fill(held, math.inf), 1, order)
         short = rows[(index[rows, : self.n_neighbors] < 0).any(1) & th.isfinite(bound[rows])]
         if short.numel():
-            episode, step = self.slot_meta(short)
-            length = self.n_neighbors + _CACHE_SLACK
-            again = self.nearest(self._key_table(key)[short], key, length + 1, episode, step)
-            index[short] = again.index[:, :length].masked_fill(~again.valid[:, :length], -1)
-            distance[short] = again.distance[:, :length]
-            bound[short] = again.distance[:, length]
-            self._refresh_threshold(key, short)
+            self._search_lists(key, short, *self.slot_meta(short))
 
     def _insert(self, key: KeyName, rows: th.Tensor, slot: th.Tensor, slot_distance: th.Tensor) -> None:
-        """Put ``slot`` into the lists of ``rows`` whose bound it beats."""
+        """Put ``slot`` into the lists of ``rows`` (it beats their bound)."""
         index, distance, bound = self.cache_index[key], self.cache_distance[key], self.cache_bound[key]
         # A list searched again after an overwrite may hold the new slot already.
-        beats = (slot_distance < bound[rows]) & ~(index[rows] == slot).any(1)
-        rows, slot_distance = rows[beats], slot_distance[beats]
-        merged_distance = th.cat([distance[rows], slot_distance.unsqueeze(1)], dim=1)
-        merged_index = th.cat([index[rows], slot.expand(rows.numel(), 1)], dim=1)
-        merged_distance, order = th.sort(merged_distance, dim=1, stable=True)
-        merged_index = th.gather(merged_index, 1, order)
+        fresh = ~(index[rows] == slot).any(1)
+        rows, slot_distance = rows[fresh], slot_distance[fresh]
+        merged_index, merged_distance = sort_neighbors(
+            th.cat([index[rows], slot.expand(rows.numel(), 1)], dim=1),
+            th.cat([distance[rows], slot_distance.unsqueeze(1)], dim=1),
+        )
         index[rows] = merged_index[:, :-1]
         distance[rows] = merged_distance[:, :-1]
         # The entry that fell off the end (inf if the list had room) is the new bound.
         bound[rows] = th.minimum(bound[rows], merged_distance[:, -1])
-        self._refresh_threshold(key, rows)
 
     def trajectories(
         self,
@@ -497,16 +453,7 @@ class EpisodicMemory:
         rows = self.n_rows_written
         tensors = {
             name: getattr(self, name)[:rows].cpu()
-            for name in (
-                "observations",
-                "actions",
-                "rewards",
-                "episode",
-                "step",
-                "episode_return",
-                "state_keys",
-                "state_action_keys",
-            )
+            for name in _STORED
         }
         tensors["state_projection"] = self.state_projection.cpu()
         tensors["state_action_projection"] = self.state_action_projection.cpu()
@@ -524,6 +471,38 @@ class EpisodicMemory:
             "cached_keys": ",".join(self.cached_keys),
         }
 
+    def relaid(self, capacity: int, n_columns: int) -> EpisodicMemory:
+        """The same transitions in another layout (``capacity`` rows x ``n_columns`` env columns), for a
+        model that goes on training with another ``n_envs`` than it was saved with.
+
+        The stored slots, oldest first (by episode, then step), are poured into the new columns in
+        equal contiguous runs, so every written row is full; the oldest slots that do not fit are
+        left out. Keys, episodes, steps and returns are copied; the lists are searched afresh.
+        """
+        slots = th.nonzero(self.episode.view(-1)[: self.n_slots] >= 0).flatten()
+        episode, step = self.slot_meta(slots)
+        order = th.argsort(episode * (int(step.max()) + 1 if step.numel() else 1) + step, stable=True)
+        slots = slots[order]
+        rows = min(capacity, slots.numel() // n_columns)
+        slots = slots[slots.numel() - rows * n_columns :]
+        memory = EpisodicMemory(
+            capacity, n_columns, self.obs_dim, self.action_dim, self.key_dim, self.gamma, 0, self.device,
+            self.n_neighbors, self.cached_keys,
+        )  # fmt: skip
+        memory.state_projection = self.state_projection.clone()
+        memory.state_action_projection = self.state_action_projection.clone()
+        # run c of the stream fills column c, top to bottom
+        grid = slots.view(n_columns, rows).T
+        for name in _STORED:
+            source = getattr(self, name)
+            flat = source.view(-1, *source.shape[2:])
+            getattr(memory, name)[:rows] = flat[grid]
+        memory.n_rows_written = rows
+        memory.next_episode_id = self.next_episode_id
+        memory.start_new_episodes()
+        memory.rebuild_neighbor_cache()
+        return memory
+
     @classmethod
     def from_state_dict(cls, state: dict, device: th.device | str = "cpu") -> EpisodicMemory:
         """Rebuild a memory saved by :meth:`state_dict`; every episode starts afresh."""
@@ -538,26 +517,18 @@ class EpisodicMemory:
         memory.state_projection = state["state_projection"].to(memory.device)
         memory.state_action_projection = state["state_action_projection"].to(memory.device)
         rows = state["observations"].shape[0]
-        for name in (
-            "observations",
-            "actions",
-            "rewards",
-            "episode",
-            "step",
-            "episode_return",
-            "state_keys",
-            "state_action_keys",
-        ):
+        for name in _STORED:
             getattr(memory, name)[:rows] = state[name].to(memory.device)
         memory.n_rows_written = rows
-        slots = th.arange(memory.n_slots, device=memory.device)
-        for key in ("state", "state_action"):
-            memory.key_norms[key][slots] = memory._key_table(key)[slots].square().sum(1)
         for key in cached_keys:
             memory.cache_index[key][: memory.n_slots] = state[f"cache_index_{key}"].to(memory.device)
             memory.cache_distance[key][: memory.n_slots] = state[f"cache_distance_{key}"].to(memory.device)
             memory.cache_bound[key][: memory.n_slots] = state[f"cache_bound_{key}"].to(memory.device)
-            memory._refresh_threshold(key, slots)
+            index = memory.indexes[key]
+            index.n_keys = memory.n_slots
+            if index.n_keys >= index.min_keys:
+                index.fit()
+            memory._sync_cell_bound(key)
         memory.next_episode_id = int(state["next_episode_id"])
         memory.start_new_episodes()
         return memory
@@ -568,8 +539,8 @@ def neighbor_weights(
 ) -> th.Tensor:
     """Weights ``w_n`` over the K neighbours, summing to 1 over the valid ones (0 if none).
 
-    ``softmin``: ``softmax(-d / T)``; ``T`` defaults to the mean valid neighbour distance of the
-    batch, so the weights do not depend on the observation scale. ``inverse``: the NEC kernel
+    ``softmin``: ``softmax(-d / T)``; ``T`` defaults to the mean of the query's own valid neighbour
+    distances, so the weights depend neither on the observation scale nor on the rest of the batch. ``inverse``: the NEC kernel
     ``1 / (d^2 + 1e-3)``. ``uniform``: equal weights.
     """
     if weighting == "uniform":
@@ -578,8 +549,8 @@ def neighbor_weights(
         raw = th.where(valid, 1.0 / (distance.square() + _INVERSE_DELTA), th.zeros_like(distance))
     elif weighting == "softmin":
         finite = th.where(valid, distance, th.zeros_like(distance))
-        if temperature is None:
-            temp = finite.sum() / valid.sum().clamp_min(1)
+        if temperature is None:  # per query: its weights depend on nothing else in the batch
+            temp = finite.sum(-1, keepdim=True) / valid.sum(-1, keepdim=True).clamp_min(1)
         else:
             temp = th.as_tensor(temperature, dtype=distance.dtype, device=distance.device)
         temp = th.where(temp > 0, temp, th.ones_like(temp))  # all distances 0: uniform

@@ -21,7 +21,7 @@ from sb3_ersac.common.memory import EpisodicMemory, Neighbors, neighbor_weights
 
 # Added to the shifted returns before the power, so the lowest-return slot keeps a small chance.
 PRIORITY_EPS = 1e-6
-TEMPERATURES = ("emac", "batch")
+TEMPERATURES = ("emac", "query")
 
 
 class EMACReplayBufferSamples(NamedTuple):
@@ -43,7 +43,7 @@ class EMACReplayBufferSamples(NamedTuple):
 
 
 def is_valid_temperature(value: Any) -> bool:
-    """``"emac"``, ``"batch"`` or a finite positive number."""
+    """``"emac"``, ``"query"`` or a finite positive number."""
     if isinstance(value, str):
         return value in TEMPERATURES
     number = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
@@ -86,7 +86,7 @@ class EMACReplayBuffer(MemoryReplayBuffer):
     :param include_self: Count the transition's own slot as its nearest neighbour (EMAC's code)
     :param temperature: Softmin temperature: ``"emac"`` (``1 / sqrt(key_dim)``, which on our
         N(0, 1/m) projections gives the weights of EMAC's untempered softmin on its N(0, 1) ones),
-        ``"batch"`` (the batch's mean neighbour distance, as ERSAC) or a positive number
+        ``"query"`` (per query, the mean of its own neighbour distances, as ERSAC) or a positive number
     :param gamma: Discount of the stored Monte-Carlo returns
     :param seed: Seed of the random projection (``None``: random)
     """
@@ -124,8 +124,9 @@ class EMACReplayBuffer(MemoryReplayBuffer):
             seed = int(np.random.default_rng().integers(2**31))
         # Other slots needed per query: K - 1 next to the own slot, or K.
         self.n_others = self.n_neighbors - 1 if self.include_self else self.n_neighbors
+        # SB3 keeps buffer_size // n_envs rows: the memory has the same rows, so ring wraps agree.
         self.memory = EpisodicMemory(
-            buffer_size,
+            self.buffer_size,
             n_envs,
             int(np.prod(self.obs_shape)),
             self.action_dim,
@@ -231,7 +232,7 @@ class EMACReplayBuffer(MemoryReplayBuffer):
         returns, valid = self.memory.stored_returns(neighbors)
         if self.temperature == "emac":
             temperature = 1.0 / math.sqrt(self.memory.key_dim)
-        elif self.temperature == "batch":
+        elif self.temperature == "query":
             temperature = None
         else:
             temperature = float(self.temperature)

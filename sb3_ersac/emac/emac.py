@@ -91,8 +91,8 @@ class EMAC(TD3):
     :param key_dim: size of the random-projection key ``P_sa [s; a]``
     :param return_priority: exponent beta of return-prioritised sampling (0: uniform)
     :param include_self: count the sampled transition's own slot as its nearest neighbour (as EMAC's code)
-    :param temperature: softmin temperature: ``"emac"`` (EMAC's untempered softmin), ``"batch"``
-        (the batch's mean neighbour distance) or a positive number
+    :param temperature: softmin temperature: ``"emac"`` (EMAC's untempered softmin), ``"query"``
+        (per query, the mean of its own neighbour distances, as ERSAC) or a positive number
     :param _init_setup_model: Whether or not to build the network at the creation of the instance
     """
 

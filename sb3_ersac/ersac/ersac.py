@@ -106,7 +106,7 @@ class ERSAC(SAC):
     :param trajectory_length: steps d of each neighbour's trajectory in the past-state block
     :param return_horizon: steps of the neighbours' discounted returns ``G_n``; ``None`` means
         ``trajectory_length``; ``"episode"`` uses full episode returns (as EMAC stores them)
-    :param neighbor_weighting: ``"softmin"`` (temperature: the batch's mean neighbour distance),
+    :param neighbor_weighting: ``"softmin"`` (temperature: per query, the mean of its own neighbour distances),
         ``"inverse"`` (``1 / (d^2 + 1e-3)``) or ``"uniform"``
     :param reward_key: ``"state_action"`` (paper) or ``"state"`` (reuse the past-state neighbours)
     :param use_past_state: append the past-state block to the observation (False: the expanded reward alone)
@@ -326,13 +326,17 @@ class ERSAC(SAC):
         return model
 
     def _restore_memory(self, state: dict) -> None:
-        if state["capacity"] != self.buffer_size or state["n_columns"] < self.n_envs:
+        saved_size = state["capacity"] * state["n_columns"]
+        if saved_size != self.buffer_size:
             raise ValueError(
-                f"The saved memory has {state['capacity']} rows x {state['n_columns']} env columns, but the loaded "
-                f"model has buffer_size={self.buffer_size} and n_envs={self.n_envs}. Load with the saved buffer_size "
-                "(do not override it) and at most as many envs as in training."
+                f"The saved memory holds {saved_size} transitions, but the loaded model has buffer_size="
+                f"{self.buffer_size}. Load with the saved buffer_size (do not override it)."
             )
-        self.replay_buffer.memory = EpisodicMemory.from_state_dict(state, self.device)
+        memory = EpisodicMemory.from_state_dict(state, self.device)
+        rows = self.replay_buffer.buffer_size
+        if (memory.capacity, memory.n_columns) != (rows, self.n_envs):  # loaded for another n_envs
+            memory = memory.relaid(rows, self.n_envs)
+        self.replay_buffer.memory = memory
 
     def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
         super().load_replay_buffer(path, truncate_last_traj)

@@ -1,0 +1,293 @@
+"""Exact k-nearest-neighbour search over a key table that changes one slot at a time.
+
+Plain torch. Two pieces:
+
+* :func:`k_nearest`: the K nearest of a set of candidate slots, under exclusions, chosen exactly.
+  Candidates are shortlisted with a float64 ``|k - o|^2 - 2 (q - o).(k - o)`` expansion around the
+  queries' mean ``o`` (centred, so its rounding error stays far below the distances even for keys
+  far from the origin), then ranked by the exact float32 ``|q - k|``. Ties are broken by slot index,
+  so every path that sees the same candidates chooses the same neighbours. Over all stored slots it
+  is the brute-force reference.
+* :class:`CellIndex`: a partition of the keys into cells (k-means centres, about ``cell_size``
+  keys each) with, per cell, its members and an upper bound ``R_c`` on their distance to its centre.
+  By the triangle inequality no member of cell ``c`` is nearer to ``q`` than ``|q - c| - R_c``, so a
+  search reads the few cells nearest to the query and proves from the bounds that no other cell can
+  hold a nearer key (where it cannot prove it, it reads every cell that might). The same bounds find
+  the keys a given key is within a per-slot radius of (which neighbour lists a new slot enters).
+  Writes move one slot between cells; the centres are refitted when the keys they were fitted on
+  have been replaced or outgrown, so the cost of a search stays about constant as the memory grows.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch as th
+
+# Extra candidates kept by the float64 shortlist before the exact ranking; a shortlist whose last
+# entry ties the K-th is widened to every candidate, so ties never depend on the shortlist.
+_SHORTLIST_MARGIN = 8
+# Upper bound on the elements of one (queries x candidates) block.
+_BLOCK_ELEMENTS = 1 << 22
+# Relative slack on the triangle-inequality bounds: larger than float32 rounding of the distances.
+_BOUND_SLACK = 1e-5
+
+
+@dataclass
+class Exclusion:
+    """Query ``b`` must not choose a slot of episode ``episode[b]`` at step ``>= from_step[b]``.
+
+    ``slot_episode`` and ``slot_step`` are the memory's flat per-slot tables.
+    """
+
+    slot_episode: th.Tensor
+    slot_step: th.Tensor
+    episode: th.Tensor
+    from_step: th.Tensor
+
+    def mask(self, candidates: th.Tensor) -> th.Tensor:
+        """``(B, M)`` bool: True where query ``b`` may not choose ``candidates[m]``."""
+        own = self.slot_episode[candidates].unsqueeze(0) == self.episode.unsqueeze(1)
+        later = self.slot_step[candidates].unsqueeze(0) >= self.from_step.unsqueeze(1)
+        return own & later
+
+    def rows(self, rows: th.Tensor) -> Exclusion:
+        return Exclusion(self.slot_episode, self.slot_step, self.episode[rows], self.from_step[rows])
+
+
+def exact_distance(keys: th.Tensor, index: th.Tensor, queries: th.Tensor) -> th.Tensor:
+    """``|q_b - k_index[b, j]|`` for ``index (B, L)``: the one formula every distance handed on comes from."""
+    return (keys[index] - queries.unsqueeze(1)).norm(dim=-1)
+
+
+def sort_neighbors(index: th.Tensor, distance: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+    """Sort each row by distance, ties by slot index (invalid entries carry ``inf`` and go last)."""
+    order = th.argsort(index, dim=1, stable=True)
+    index, distance = th.gather(index, 1, order), th.gather(distance, 1, order)
+    distance, order = th.sort(distance, dim=1, stable=True)
+    return th.gather(index, 1, order), distance
+
+
+def k_nearest(
+    keys: th.Tensor, queries: th.Tensor, candidates: th.Tensor, k: int, exclusion: Exclusion | None = None
+) -> tuple[th.Tensor, th.Tensor]:
+    """The ``k`` nearest of ``candidates`` (flat slot indices, shared by all queries) to each query.
+
+    Returns ``index (B, k)`` and exact ``distance (B, k)``, sorted by distance then index; ``-1`` and
+    ``inf`` where fewer than ``k`` candidates are eligible.
+    """
+    batch, device = queries.shape[0], queries.device
+    n = candidates.numel()
+    index = th.full((batch, k), -1, dtype=th.long, device=device)
+    distance = th.full((batch, k), math.inf, device=device)
+    if n == 0 or batch == 0:
+        return index, distance
+    n_keep = min(k + _SHORTLIST_MARGIN, n)
+    origin = queries.double().mean(0)
+    centred = queries.double() - origin
+    best_score = best_index = None
+    block = max(1, _BLOCK_ELEMENTS // batch)
+    for start in range(0, n, block):
+        slots = candidates[start : start + block]
+        stored = keys[slots].double() - origin
+        # |q - k|^2 - |q|^2, in float64 around the queries' mean: only a shortlist, ranked exactly below
+        score = th.addmm((stored * stored).sum(1).unsqueeze(0), centred, stored.T, alpha=-2.0)
+        if exclusion is not None:
+            score.masked_fill_(exclusion.mask(slots), math.inf)
+        top = th.topk(score, min(n_keep, slots.numel()), dim=1, largest=False)
+        found = slots[top.indices]
+        if best_score is None:
+            best_score, best_index = top.values, found
+        else:
+            merged = th.topk(th.cat([best_score, top.values], 1), n_keep, dim=1, largest=False)
+            best_index = th.gather(th.cat([best_index, found], 1), 1, merged.indices)
+            best_score = merged.values
+    eligible = th.isfinite(best_score)
+    shortlist_distance = exact_distance(keys, best_index, queries).masked_fill(~eligible, math.inf)
+    shortlist_index = best_index.masked_fill(~eligible, -1)
+    shortlist_index, shortlist_distance = sort_neighbors(shortlist_index, shortlist_distance)
+    m = min(k, n_keep)
+    index[:, :m], distance[:, :m] = shortlist_index[:, :m], shortlist_distance[:, :m]
+    if n_keep < n:
+        # the last shortlisted entry near the K-th: more such candidates may lie outside the shortlist
+        last, kth = shortlist_distance[:, -1], shortlist_distance[:, k - 1]
+        crowded = th.nonzero(th.isfinite(last) & (last <= kth * (1 + _BOUND_SLACK) + 1e-30)).flatten()
+        for row in crowded.tolist():
+            all_distance = exact_distance(keys, candidates.unsqueeze(0), queries[row : row + 1])
+            if exclusion is not None:
+                all_distance.masked_fill_(exclusion.rows(th.tensor([row], device=device)).mask(candidates), math.inf)
+            row_index, row_distance = sort_neighbors(candidates.unsqueeze(0), all_distance)
+            row_index = row_index[:, :k].masked_fill(~th.isfinite(row_distance[:, :k]), -1)
+            index[row], distance[row] = row_index[0], row_distance[0, :k]
+    return index, distance
+
+
+class CellIndex:
+    """Cells over the first ``n`` rows of ``keys`` (a view of the memory's flat key table).
+
+    :param keys: ``(n_slots_total, key_dim)``; its rows change in place as the memory writes
+    :param cell_size: aim for this many keys per cell
+    :param min_keys: below this many stored keys, no cells: every search reads all keys
+    :param probe: cells read first by a search, nearest lower bound first
+    :param seed: seed of the k-means initialisation
+    """
+
+    def __init__(self, keys: th.Tensor, cell_size: int = 256, min_keys: int = 2048, probe: int = 3, seed: int = 0) -> None:
+        self.keys = keys
+        self.cell_size = cell_size
+        self.min_keys = min_keys
+        self.probe = probe
+        self.seed = seed
+        device = keys.device
+        n_total = keys.shape[0]
+        self.n_keys = 0  # keys [0, n_keys) are indexed
+        self.centres: th.Tensor | None = None
+        self.radius = th.zeros(0, device=device)  # per cell, >= every member's distance to its centre
+        self.count = th.zeros(0, dtype=th.long, device=device)  # per cell, used width of its row in members
+        self.members = th.full((0, 0), -1, dtype=th.long, device=device)  # (cells, width), -1: empty
+        self.cell_of = th.full((n_total,), -1, dtype=th.long, device=device)
+        self.position = th.full((n_total,), -1, dtype=th.long, device=device)
+        self.writes_since_fit = 0
+        self.keys_at_fit = 0
+        self.fits = 0  # how many times the cells were fitted (callers keep per-cell tables in step)
+
+    @property
+    def active(self) -> bool:
+        return self.centres is not None
+
+    # ---------------------------------------------------------------- upkeep
+    def update(self, slots: th.Tensor, n_keys: int) -> None:
+        """The keys of ``slots`` were just written; keys ``[0, n_keys)`` now hold data."""
+        self.n_keys = n_keys
+        if not self.active:
+            if n_keys >= self.min_keys:
+                self.fit()
+            return
+        self.writes_since_fit += slots.numel()
+        if self.writes_since_fit >= self.keys_at_fit:  # the fitted keys are outgrown or replaced
+            self.fit()
+            return
+        old_cell = self.cell_of[slots]
+        indexed = old_cell >= 0
+        self.members[old_cell[indexed], self.position[slots[indexed]]] = -1  # a hole, filled at the next fit
+        keys = self.keys[slots]
+        cell = self._nearest_centre(keys)
+        self.radius[cell] = th.maximum(self.radius[cell], (keys - self.centres[cell]).norm(dim=1))
+        for slot, c in zip(slots.tolist(), cell.tolist()):
+            position = int(self.count[c])
+            if position == self.members.shape[1]:
+                self._widen()
+            self.members[c, position] = slot
+            self.cell_of[slot], self.position[slot] = c, position
+            self.count[c] += 1
+
+    def fit(self) -> None:
+        """Refit the centres to the stored keys (a few k-means steps on a sample) and reassign every key."""
+        n, device = self.n_keys, self.keys.device
+        keys = self.keys[:n]
+        n_cells = max(1, n // self.cell_size)
+        generator = th.Generator().manual_seed(self.seed + n)
+        sample = keys[th.randperm(n, generator=generator)[: min(n, 64 * n_cells)].to(device)]
+        centres = sample[:n_cells].clone()
+        for _ in range(5):
+            assign = _nearest_rows(sample, centres)
+            total = th.zeros_like(centres).index_add_(0, assign, sample)
+            size = th.bincount(assign, minlength=n_cells).unsqueeze(1)
+            centres = th.where(size > 0, total / size.clamp_min(1), centres)
+        self.centres = centres
+        cell = _nearest_rows(keys, centres)
+        count = th.bincount(cell, minlength=n_cells)
+        width = max(64, 1 << int(math.ceil(math.log2(max(1, int(count.max())) * 1.25))))
+        order = th.argsort(cell, stable=True)
+        start = th.cumsum(count, 0) - count
+        position = th.empty(n, dtype=th.long, device=device)
+        position[order] = th.arange(n, device=device) - start[cell[order]]
+        self.members = th.full((n_cells, width), -1, dtype=th.long, device=device)
+        self.members[cell, position] = th.arange(n, device=device)
+        self.count = count
+        self.cell_of[:n], self.position[:n] = cell, position
+        self.radius = th.zeros(n_cells, device=device).scatter_reduce_(
+            0, cell, (keys - centres[cell]).norm(dim=1), reduce="amax"
+        )
+        self.keys_at_fit, self.writes_since_fit = n, 0
+        self.fits += 1
+
+    def _widen(self) -> None:
+        wider = th.full((self.members.shape[0], 2 * self.members.shape[1]), -1, dtype=th.long, device=self.members.device)
+        wider[:, : self.members.shape[1]] = self.members
+        self.members = wider
+
+    def _nearest_centre(self, keys: th.Tensor) -> th.Tensor:
+        return _nearest_rows(keys, self.centres)
+
+    # ---------------------------------------------------------------- queries
+    def _lower_bounds(self, queries: th.Tensor) -> th.Tensor:
+        """``(B, cells)``: no member of a cell is nearer to the query than this (``inf`` for empty cells)."""
+        gap = th.cdist(queries, self.centres, compute_mode="donot_use_mm_for_euclid_dist") - self.radius
+        lower = gap * (1 - _BOUND_SLACK) - _BOUND_SLACK * self.radius - 1e-6
+        return lower.masked_fill(self.count == 0, math.inf)
+
+    def _members_of(self, cells: th.Tensor) -> th.Tensor:
+        slots = self.members[cells].flatten()
+        return slots[slots >= 0]
+
+    def search(self, queries: th.Tensor, k: int, exclusion: Exclusion | None = None) -> tuple[th.Tensor, th.Tensor]:
+        """Exact :func:`k_nearest` over every indexed key, reading only the cells that could matter.
+
+        The queries of one call share their candidates: pass queries that lie close together (one
+        act-time batch, one cell's keys), or few.
+        """
+        every = th.arange(self.n_keys, device=self.keys.device)
+        if not self.active:
+            return k_nearest(self.keys, queries, every, k, exclusion)
+        lower = self._lower_bounds(queries)
+        n_cells = lower.shape[1]
+        probed = th.topk(lower, min(self.probe, n_cells), dim=1, largest=False).indices
+        cells = th.unique(probed)
+        index, distance = k_nearest(self.keys, queries, self._members_of(cells), k, exclusion)
+        # a query is settled once no unread cell's bound is below its K-th distance
+        unread = th.ones(n_cells, dtype=th.bool, device=lower.device)
+        unread[cells] = False
+        unsettled = ((lower <= distance[:, k - 1 : k]) & unread).any(1)
+        for row in th.nonzero(unsettled).flatten().tolist():
+            needed = th.nonzero(lower[row] <= distance[row, k - 1]).flatten()
+            row_exclusion = None if exclusion is None else exclusion.rows(th.tensor([row], device=lower.device))
+            found = k_nearest(self.keys, queries[row : row + 1], self._members_of(needed), k, row_exclusion)
+            index[row], distance[row] = found[0][0], found[1][0]
+        return index, distance
+
+    def within(self, query: th.Tensor, radius: th.Tensor, cell_radius: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """Slots ``j`` with ``|query - k_j| <= radius[j]``, and those distances.
+
+        ``radius`` is per slot; ``cell_radius[c]`` must be at least the largest ``radius`` of cell
+        ``c``'s members (see :meth:`cell_maximum`). Without cells, every key is read.
+        """
+        if self.active:
+            lower = self._lower_bounds(query.unsqueeze(0))[0]
+            slots = self._members_of(th.nonzero(lower <= cell_radius).flatten())
+        else:
+            slots = th.arange(self.n_keys, device=self.keys.device)
+        distance = exact_distance(self.keys, slots.unsqueeze(0), query.unsqueeze(0))[0]
+        inside = distance <= radius[slots]
+        return slots[inside], distance[inside]
+
+    def cell_maximum(self, per_slot: th.Tensor) -> th.Tensor:
+        """Per cell, the largest value of ``per_slot`` over its members."""
+        n = self.n_keys
+        out = th.full((self.members.shape[0],), -math.inf, device=per_slot.device)
+        if n:
+            indexed = self.cell_of[:n] >= 0
+            out.scatter_reduce_(0, self.cell_of[:n][indexed], per_slot[:n][indexed], reduce="amax")
+        return out
+
+
+def _nearest_rows(points: th.Tensor, centres: th.Tensor, block: int = 65536) -> th.Tensor:
+    """Index of the nearest centre of each point (by the fast expansion: the cells need not be the
+    nearest centre's for the search to be exact, only the radii true, and those are measured)."""
+    norms = (centres * centres).sum(1)
+    out = []
+    for start in range(0, points.shape[0], block):
+        chunk = points[start : start + block]
+        out.append(th.addmm(norms.unsqueeze(0), chunk, centres.T, alpha=-2.0).argmin(1))
+    return th.cat(out) if out else th.zeros(0, dtype=th.long, device=points.device)

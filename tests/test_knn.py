@@ -1,0 +1,160 @@
+"""The search (sb3_ersac.common.knn) and the memory's lists against a float64 brute force."""
+
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+from test_memory import fill_random
+
+from sb3_ersac import EpisodicReplayBuffer
+from sb3_ersac.common.knn import CellIndex, Exclusion, k_nearest
+from sb3_ersac.common.memory import EpisodicMemory
+
+SMALL_CELLS = {"cell_size": 8, "min_keys": 32, "probe": 2}  # cells from 32 keys on: the index is exercised
+
+
+def float64_knn(keys, query, k, eligible):
+    """The K nearest in the float32 key space, distances in float64, ties by slot index."""
+    dist = np.sqrt(((keys.astype(np.float64) - query.astype(np.float64)) ** 2).sum(1))
+    order = np.lexsort((np.arange(len(keys)), dist))
+    return [i for i in order if eligible[i]][:k]
+
+
+def walk(rng, n, dim, offset, step):
+    """A random walk far from the origin: what unnormalised MuJoCo positions and velocities look like."""
+    return (offset + np.cumsum(rng.normal(scale=step, size=(n, dim)), axis=0)).astype(np.float32)
+
+
+@pytest.mark.parametrize("offset", [100.0, 1000.0])
+def test_choice_is_exact_far_from_the_origin(offset):
+    rng = np.random.default_rng(0)
+    keys = th.as_tensor(walk(rng, 3000, 10, offset, 0.01))
+    queries = keys[rng.integers(0, 3000, size=200)] + th.as_tensor(rng.normal(scale=0.005, size=(200, 10)), dtype=th.float32)
+    index, distance = k_nearest(keys, queries, th.arange(3000), 2)
+    for b in range(200):
+        expected = float64_knn(keys.numpy(), queries[b].numpy(), 2, np.ones(3000, bool))
+        assert index[b].tolist() == expected
+    cells = CellIndex(keys, cell_size=64, min_keys=256)
+    cells.update(th.arange(3000), 3000)
+    assert cells.active
+    found, found_distance = cells.search(queries[:1], 2)
+    assert th.equal(found, index[:1]) and th.equal(found_distance, distance[:1])
+
+
+@pytest.mark.parametrize("offset", [100.0, 1000.0])
+@pytest.mark.parametrize("cached", [False, True])
+def test_memory_chooses_the_true_nearest_far_from_the_origin(offset, cached):
+    """Defect: 21-28% of queries got a neighbour outside the true K nearest with keys ~220 from the origin."""
+    rng = np.random.default_rng(5)
+    memory = EpisodicMemory(1500, 1, 10, 1, 10, seed=0, cached_keys=("state",) if cached else (), index_kwargs=SMALL_CELLS)
+    states = walk(rng, 1500, 10, offset, 0.01)
+    for t in range(1500):
+        memory.write(t, th.as_tensor(states[t : t + 1]), th.zeros(1, 1), th.zeros(1), th.tensor([t % 100 == 99]))
+    keys = memory.keys("state").numpy()
+    episode, step = (x.numpy() for x in memory.slot_meta(th.arange(1500)))
+    slots = rng.integers(0, 1500, size=100)
+    found = memory.slot_neighbors(th.as_tensor(slots), "state")
+    for b, slot in enumerate(slots):
+        eligible = ~((episode == episode[slot]) & (step >= step[slot]))
+        assert found.index[b].tolist() == float64_knn(keys, keys[slot], 2, eligible)
+
+
+@pytest.mark.parametrize("data", ["spread", "clustered", "ties"])
+def test_cell_search_equals_brute_force_with_exclusions(data):
+    rng = np.random.default_rng(1)
+    n = 2000
+    if data == "spread":
+        keys = rng.normal(size=(n, 6)) * 3
+    elif data == "clustered":
+        keys = rng.normal(size=(20, 6))[rng.integers(0, 20, n)] * 10 + rng.normal(scale=0.05, size=(n, 6))
+    else:  # many exact duplicates: the choice among equals must be the lowest slot index on every path
+        keys = rng.integers(0, 4, size=(n, 6)).astype(float)
+    keys = th.as_tensor(keys, dtype=th.float32)
+    episode = th.as_tensor(np.arange(n) // 50)
+    step = th.as_tensor(np.arange(n) % 50)
+    cells = CellIndex(keys, cell_size=32, min_keys=64, probe=2)
+    cells.update(th.arange(n), n)
+    slots = th.as_tensor(rng.integers(0, n, size=64))
+    exclusion = Exclusion(episode, step, episode[slots], step[slots])
+    for queries, ex in ((keys[slots], exclusion), (keys[slots[:1]] + 0.3, None)):
+        found = cells.search(queries, 3, ex)
+        reference = k_nearest(keys, queries, th.arange(n), 3, ex)
+        assert th.equal(found[0], reference[0]) and th.equal(found[1], reference[1])
+    found = cells.search(keys[slots], 3, exclusion)
+    for b in range(64):
+        eligible = ~((episode == episode[slots[b]]) & (step >= step[slots[b]])).numpy()
+        assert found[0][b].tolist() == float64_knn(keys.numpy(), keys[slots[b]].numpy(), 3, eligible)
+
+
+@pytest.mark.parametrize("n_columns", [1, 3])
+@pytest.mark.parametrize("key", ["state", "state_action"])
+def test_lists_kept_through_the_index_equal_brute_force_through_overwrites(n_columns, key):
+    rng = np.random.default_rng(2)
+    cached = EpisodicMemory(120, n_columns, 4, 2, 3, seed=1, n_neighbors=2, cached_keys=(key,), index_kwargs=SMALL_CELLS)
+    brute = EpisodicMemory(120, n_columns, 4, 2, 3, seed=1)
+    for n_writes in (30, 120, 400):  # no cells yet, cells, cells refitted after the ring wrapped
+        state = rng.bit_generator.state
+        fill_random(cached, n_writes, rng, end_prob=0.05)
+        rng.bit_generator.state = state
+        fill_random(brute, n_writes, rng, end_prob=0.05)
+        slots = th.arange(cached.n_slots)
+        episode, step = brute.slot_meta(slots)
+        fast = cached.slot_neighbors(slots, key)
+        reference = brute.nearest(brute.keys(key), key, 2, episode, step)
+        assert th.equal(fast.index, reference.index) and th.equal(fast.valid, reference.valid)
+        assert th.equal(fast.distance, reference.distance)
+        queries = brute.keys(key)[:5] + 0.01
+        assert th.equal(cached.nearest(queries, key, 2).index, brute.nearest(queries, key, 2).index)
+    assert cached.indexes[key].active and cached.indexes[key].fits >= 2
+
+
+def test_bulk_build_equals_incremental_writes_with_cells():
+    rng = np.random.default_rng(3)
+    incremental = EpisodicMemory(200, 2, 3, 1, 3, n_neighbors=2, cached_keys=("state",), index_kwargs=SMALL_CELLS)
+    bulk = EpisodicMemory(200, 2, 3, 1, 3, n_neighbors=2, cached_keys=("state",), index_kwargs=SMALL_CELLS)
+    state = rng.bit_generator.state
+    fill_random(incremental, 300, rng)
+    rng.bit_generator.state = state
+    with bulk.deferred_cache_updates():
+        fill_random(bulk, 300, rng)
+    slots = th.arange(bulk.n_slots)
+    assert bulk.indexes["state"].active
+    assert th.equal(incremental.slot_neighbors(slots, "state").index, bulk.slot_neighbors(slots, "state").index)
+    assert th.equal(incremental.slot_neighbors(slots, "state").distance, bulk.slot_neighbors(slots, "state").distance)
+
+
+@pytest.mark.parametrize("n_envs", [2, 3])
+def test_memory_has_the_replay_buffers_rows_for_several_envs(n_envs):
+    """Defect: the memory had buffer_size rows per column while SB3 keeps buffer_size // n_envs."""
+    space = spaces.Box(-10, 10, (1,))
+    buffer = EpisodicReplayBuffer(
+        2 * n_envs, space, space, n_envs=n_envs, n_neighbors=1, trajectory_length=2, return_horizon="episode", gamma=0.5
+    )
+    assert buffer.buffer_size == 2 and buffer.memory.capacity == 2
+    # one 3-step episode per column: rows 0, 1, then 0 again (the ring wraps); it ends at step 2
+    for t in range(3):
+        obs = np.full((n_envs, 1), float(t), np.float32)
+        done = np.full(n_envs, t == 2)
+        infos = [{"TimeLimit.truncated": False} for _ in range(n_envs)]
+        buffer.add(obs, obs + 1, np.zeros((n_envs, 1), np.float32), np.ones(n_envs, np.float32), done, infos)
+    expanded = buffer.expand_observations(np.array([[1.0]]))
+    _, _, mask, _ = buffer.layout.unpack(th.as_tensor(expanded))
+    assert mask[0, 0].tolist() == [True, True]  # step 1's successor is step 2, in row 0
+    # the return of step 1 is r_1 + 0.5 r_2 = 1.5; step 2's is 1
+    assert buffer.memory.episode_return[1].tolist() == [1.5] * n_envs
+    assert buffer.memory.episode_return[0].tolist() == [1.0] * n_envs
+
+
+def test_act_time_weights_of_a_state_do_not_depend_on_the_batch():
+    """Defect: the softmin temperature was the mean distance of whatever batch was queried."""
+    rng = np.random.default_rng(4)
+    space = spaces.Box(-10, 10, (3,))
+    buffer = EpisodicReplayBuffer(500, space, spaces.Box(-1, 1, (1,)), n_neighbors=3, seed=0)
+    for t in range(400):
+        obs = rng.normal(size=(1, 3)).astype(np.float32)
+        buffer.add(obs, obs, rng.uniform(-1, 1, (1, 1)).astype(np.float32), np.zeros(1), np.array([t % 50 == 49]), [{}])
+    states = rng.normal(size=(4, 3)).astype(np.float32) * np.array([[1.0], [3.0], [0.1], [5.0]], np.float32)
+    together = buffer.expand_observations(states)
+    for b in range(4):
+        alone = buffer.expand_observations(states[b : b + 1])
+        np.testing.assert_allclose(alone[0], together[b], rtol=1e-6, atol=1e-7)
