@@ -127,13 +127,16 @@ class CellIndex:
     """Cells over the first ``n`` rows of ``keys`` (a view of the memory's flat key table).
 
     :param keys: ``(n_slots_total, key_dim)``; its rows change in place as the memory writes
-    :param cell_size: aim for this many keys per cell
+    :param cell_size: keys per cell to aim for; ``None`` grows it with the memory, ``sqrt(n) / 8`` but at
+        least 16, which balances the distances to every centre against the keys read in the nearest cells
     :param min_keys: below this many stored keys, no cells: every search reads all keys
     :param probe: cells read first by a search, nearest lower bound first
     :param seed: seed of the k-means initialisation
     """
 
-    def __init__(self, keys: th.Tensor, cell_size: int = 256, min_keys: int = 2048, probe: int = 3, seed: int = 0) -> None:
+    def __init__(
+        self, keys: th.Tensor, cell_size: int | None = None, min_keys: int = 2048, probe: int = 8, seed: int = 0
+    ) -> None:
         self.keys = keys
         self.cell_size = cell_size
         self.min_keys = min_keys
@@ -147,6 +150,7 @@ class CellIndex:
         self.count = th.zeros(0, dtype=th.long, device=device)  # per cell, used width of its row in members
         self.members = th.full((0, 0), -1, dtype=th.long, device=device)  # (cells, width), -1: empty
         self.cell_of = th.full((n_total,), -1, dtype=th.long, device=device)
+        self.to_centre = th.zeros(n_total, device=device)  # each indexed key's distance to its cell's centre
         self.position = th.full((n_total,), -1, dtype=th.long, device=device)
         self.writes_since_fit = 0
         self.keys_at_fit = 0
@@ -173,7 +177,9 @@ class CellIndex:
         self.members[old_cell[indexed], self.position[slots[indexed]]] = -1  # a hole, filled at the next fit
         keys = self.keys[slots]
         cell = self._nearest_centre(keys)
-        self.radius[cell] = th.maximum(self.radius[cell], (keys - self.centres[cell]).norm(dim=1))
+        to_centre = (keys - self.centres[cell]).norm(dim=1)
+        self.to_centre[slots] = to_centre
+        self.radius[cell] = th.maximum(self.radius[cell], to_centre)
         for slot, c in zip(slots.tolist(), cell.tolist()):
             position = int(self.count[c])
             if position == self.members.shape[1]:
@@ -186,9 +192,10 @@ class CellIndex:
         """Refit the centres to the stored keys (a few k-means steps on a sample) and reassign every key."""
         n, device = self.n_keys, self.keys.device
         keys = self.keys[:n]
-        n_cells = max(1, n // self.cell_size)
+        cell_size = self.cell_size or max(16, int(math.sqrt(n) / 8))
+        n_cells = max(1, n // cell_size)
         generator = th.Generator().manual_seed(self.seed + n)
-        sample = keys[th.randperm(n, generator=generator)[: min(n, 64 * n_cells)].to(device)]
+        sample = keys[th.randperm(n, generator=generator)[: min(n, 8 * n_cells)].to(device)]
         centres = sample[:n_cells].clone()
         for _ in range(5):
             assign = _nearest_rows(sample, centres)
@@ -198,7 +205,7 @@ class CellIndex:
         self.centres = centres
         cell = _nearest_rows(keys, centres)
         count = th.bincount(cell, minlength=n_cells)
-        width = max(64, 1 << int(math.ceil(math.log2(max(1, int(count.max())) * 1.25))))
+        width = 16 * math.ceil(1.25 * max(1, int(count.max())) / 16)  # room to grow before a widening
         order = th.argsort(cell, stable=True)
         start = th.cumsum(count, 0) - count
         position = th.empty(n, dtype=th.long, device=device)
@@ -207,14 +214,14 @@ class CellIndex:
         self.members[cell, position] = th.arange(n, device=device)
         self.count = count
         self.cell_of[:n], self.position[:n] = cell, position
-        self.radius = th.zeros(n_cells, device=device).scatter_reduce_(
-            0, cell, (keys - centres[cell]).norm(dim=1), reduce="amax"
-        )
+        self.to_centre[:n] = (keys - centres[cell]).norm(dim=1)
+        self.radius = th.zeros(n_cells, device=device).scatter_reduce_(0, cell, self.to_centre[:n], reduce="amax")
         self.keys_at_fit, self.writes_since_fit = n, 0
         self.fits += 1
 
     def _widen(self) -> None:
-        wider = th.full((self.members.shape[0], 2 * self.members.shape[1]), -1, dtype=th.long, device=self.members.device)
+        width = self.members.shape[1] + max(16, self.members.shape[1] // 2)
+        wider = th.full((self.members.shape[0], width), -1, dtype=th.long, device=self.members.device)
         wider[:, : self.members.shape[1]] = self.members
         self.members = wider
 
@@ -250,11 +257,11 @@ class CellIndex:
         unread = th.ones(n_cells, dtype=th.bool, device=lower.device)
         unread[cells] = False
         unsettled = ((lower <= distance[:, k - 1 : k]) & unread).any(1)
-        for row in th.nonzero(unsettled).flatten().tolist():
-            needed = th.nonzero(lower[row] <= distance[row, k - 1]).flatten()
-            row_exclusion = None if exclusion is None else exclusion.rows(th.tensor([row], device=lower.device))
-            found = k_nearest(self.keys, queries[row : row + 1], self._members_of(needed), k, row_exclusion)
-            index[row], distance[row] = found[0][0], found[1][0]
+        rows = th.nonzero(unsettled).flatten()
+        if rows.numel():  # read every cell that might hold a nearer key for one of them, all together
+            needed = th.nonzero((lower[rows] <= distance[rows, k - 1 : k]).any(0)).flatten()
+            row_exclusion = None if exclusion is None else exclusion.rows(rows)
+            index[rows], distance[rows] = k_nearest(self.keys, queries[rows], self._members_of(needed), k, row_exclusion)
         return index, distance
 
     def within(self, query: th.Tensor, radius: th.Tensor, cell_radius: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
@@ -264,8 +271,15 @@ class CellIndex:
         ``c``'s members (see :meth:`cell_maximum`). Without cells, every key is read.
         """
         if self.active:
-            lower = self._lower_bounds(query.unsqueeze(0))[0]
-            slots = self._members_of(th.nonzero(lower <= cell_radius).flatten())
+            to_cells = th.cdist(query.unsqueeze(0), self.centres, compute_mode="donot_use_mm_for_euclid_dist")[0]
+            lower = to_cells * (1 - _BOUND_SLACK) - (1 + _BOUND_SLACK) * self.radius - 1e-6
+            cells = th.nonzero((lower <= cell_radius) & (self.count > 0)).flatten()
+            slots = self.members[cells]
+            held = slots >= 0
+            slots = slots.clamp_min(0)
+            # per member, | |q - c| - |k - c| | <= |q - k|: most members are ruled out without reading their key
+            gap = (to_cells[cells].unsqueeze(1) - self.to_centre[slots]).abs() * (1 - _BOUND_SLACK) - 1e-6
+            slots = slots[held & (gap <= radius[slots])]
         else:
             slots = th.arange(self.n_keys, device=self.keys.device)
         distance = exact_distance(self.keys, slots.unsqueeze(0), query.unsqueeze(0))[0]
@@ -282,10 +296,11 @@ class CellIndex:
         return out
 
 
-def _nearest_rows(points: th.Tensor, centres: th.Tensor, block: int = 65536) -> th.Tensor:
+def _nearest_rows(points: th.Tensor, centres: th.Tensor) -> th.Tensor:
     """Index of the nearest centre of each point (by the fast expansion: the cells need not be the
     nearest centre's for the search to be exact, only the radii true, and those are measured)."""
     norms = (centres * centres).sum(1)
+    block = max(1, _BLOCK_ELEMENTS // centres.shape[0])
     out = []
     for start in range(0, points.shape[0], block):
         chunk = points[start : start + block]

@@ -10,14 +10,10 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecNormalize
 
-from sb3_ersac.common.buffers import (
-    MemoryReplayBuffer,
-    check_box_spaces,
-    check_memory_usage,
-    check_number,
-    check_positive_int,
-)
+from sb3_ersac.common.buffers import MemoryReplayBuffer
+from sb3_ersac.common.checks import check_box_spaces, check_memory_usage, check_number, check_positive_int
 from sb3_ersac.common.memory import EpisodicMemory, Neighbors, neighbor_weights
+from sb3_ersac.common.retrieval import scale_returns_like_rewards
 
 # Added to the shifted returns before the power, so the lowest-return slot keeps a small chance.
 PRIORITY_EPS = 1e-6
@@ -195,8 +191,7 @@ class EMACReplayBuffer(MemoryReplayBuffer):
         observations, actions, next_observations, dones, rewards = map(self.to_torch, data)
         slots = th.as_tensor(batch_inds * self.memory.n_columns + env_indices, device=self.device)
         values, valid = self.memory_values(slots)
-        if env is not None and env.norm_reward:  # returns scaled as SB3 scales rewards (without the clip)
-            values = values / math.sqrt(float(env.ret_rms.var) + env.epsilon)
+        values = scale_returns_like_rewards(values, env)
         return EMACReplayBufferSamples(
             observations,
             actions,

@@ -21,11 +21,10 @@ from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.td3.td3 import TD3
 from torch.nn import functional as F
 
-from sb3_ersac.common.buffers import check_box_spaces, check_number
-from sb3_ersac.common.memory import EpisodicMemory
+from sb3_ersac.common.buffers import restore_memory_of_loaded_buffer
+from sb3_ersac.common.checks import check_box_spaces, check_number, check_off_policy_options
 from sb3_ersac.emac.buffers import EMACReplayBuffer
 from sb3_ersac.emac.policies import MlpPolicy
-from sb3_ersac.ersac.ersac import check_off_policy_options
 
 SelfEMAC = TypeVar("SelfEMAC", bound="EMAC")
 
@@ -286,11 +285,4 @@ class EMAC(TD3):
     def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
         """Load a buffer saved by ``save_replay_buffer``, with its memory; the next transitions start new episodes."""
         super().load_replay_buffer(path, truncate_last_traj)
-        buffer = self.replay_buffer
-        if not isinstance(buffer, EMACReplayBuffer):
-            raise ValueError(f"{path} holds a {type(buffer).__name__}, not an EMACReplayBuffer saved by EMAC.")
-        if buffer.memory.device != th.device(self.device):  # SB3 moved the buffer's device; move the memory too
-            buffer.memory = EpisodicMemory.from_state_dict(buffer.memory.state_dict(), self.device)
-        else:
-            # Episodes open at save time are closed without a return; new ones begin with the next step.
-            buffer.memory.start_new_episodes()
+        restore_memory_of_loaded_buffer(self, path, EMACReplayBuffer)

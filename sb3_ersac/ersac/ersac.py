@@ -19,43 +19,17 @@ from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.save_util import open_path
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
-from stable_baselines3.common.vec_env import VecEnv, unwrap_vec_normalize
 
-from sb3_ersac.common.buffers import EpisodicReplayBuffer, check_box_spaces, check_memory_usage
+from sb3_ersac.common.buffers import EpisodicReplayBuffer, restore_memory_of_loaded_buffer
+from sb3_ersac.common.checks import check_box_spaces, check_off_policy_options, check_vec_normalize
 from sb3_ersac.common.memory import EpisodicMemory
+from sb3_ersac.common.retrieval import RETRIEVAL_BUFFER_KWARGS, EpisodicRetrieval
 from sb3_ersac.ersac.policies import ERSACPolicy, PastStateExtractor
 
 SelfERSAC = TypeVar("SelfERSAC", bound="ERSAC")
 
 # Not ".pth": SB3 loads every .pth member of the archive as module parameters.
 MEMORY_FILE = "episodic_memory.pt"
-
-
-def check_vec_normalize(algo: str, env: GymEnv | None) -> None:
-    """Refuse observation normalisation: keys are computed on raw observations."""
-    vec_normalize = unwrap_vec_normalize(env) if isinstance(env, VecEnv) else None
-    if vec_normalize is not None and vec_normalize.norm_obs:
-        raise ValueError(
-            f"{algo} does not support VecNormalize(norm_obs=True): memory keys are computed on raw observations. "
-            "Use VecNormalize(env, norm_obs=False, norm_reward=True) or no VecNormalize."
-        )
-
-
-def check_off_policy_options(
-    algo: str, n_steps: int, optimize_memory_usage: bool, replay_buffer_class: Any, required: type
-) -> None:
-    if n_steps != 1:
-        raise ValueError(
-            f"{algo} does not support n_steps={n_steps}: the episodic memory uses one-step transitions. Set n_steps=1."
-        )
-    check_memory_usage(algo, optimize_memory_usage)
-    if replay_buffer_class is not None and not (
-        isinstance(replay_buffer_class, type) and issubclass(replay_buffer_class, required)
-    ):
-        raise ValueError(
-            f"{algo} needs an episodic replay buffer; got replay_buffer_class={replay_buffer_class!r}. "
-            f"Leave replay_buffer_class=None (it defaults to {required.__name__}) or pass a subclass of it."
-        )
 
 
 class ERSAC(SAC):
@@ -116,6 +90,7 @@ class ERSAC(SAC):
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": ERSACPolicy}
     replay_buffer: EpisodicReplayBuffer
+    retrieval: EpisodicRetrieval  # memory, search, layout and weighting: what acting and sampling read
 
     def __init__(
         self,
@@ -208,6 +183,27 @@ class ERSAC(SAC):
     def _setup_model(self) -> None:
         check_box_spaces("ERSAC", self.observation_space, self.action_space)
         if self.replay_buffer is None:
+            buffer_kwargs = dict(self.replay_buffer_kwargs)
+            retrieval_kwargs = {name: buffer_kwargs.pop(name) for name in RETRIEVAL_BUFFER_KWARGS if name in buffer_kwargs}
+            # SB3's buffer keeps buffer_size // n_envs rows per env column; the memory has the same slots.
+            self.retrieval = EpisodicRetrieval.build(
+                max(self.buffer_size // self.n_envs, 1),
+                self.n_envs,
+                int(np.prod(self.observation_space.shape)),
+                int(np.prod(self.action_space.shape)),
+                key_dim=self.key_dim,
+                gamma=self.gamma,
+                seed=self.seed,
+                device=self.device,
+                eta=self.eta,
+                n_neighbors=self.n_neighbors,
+                trajectory_length=self.trajectory_length,
+                return_horizon=self.return_horizon,
+                neighbor_weighting=self.neighbor_weighting,
+                reward_key=self.reward_key,
+                use_past_state=self.use_past_state,
+                **retrieval_kwargs,
+            )
             self.replay_buffer = self.replay_buffer_class(
                 self.buffer_size,
                 self.observation_space,
@@ -215,22 +211,13 @@ class ERSAC(SAC):
                 device=self.device,
                 n_envs=self.n_envs,
                 optimize_memory_usage=self.optimize_memory_usage,
-                eta=self.eta,
-                n_neighbors=self.n_neighbors,
-                key_dim=self.key_dim,
-                trajectory_length=self.trajectory_length,
-                return_horizon=self.return_horizon,
-                neighbor_weighting=self.neighbor_weighting,
-                reward_key=self.reward_key,
-                use_past_state=self.use_past_state,
-                gamma=self.gamma,
-                seed=self.seed,
-                **self.replay_buffer_kwargs,
+                retrieval=self.retrieval,
+                **buffer_kwargs,
             )
         if not self.use_past_state:
             super()._setup_model()
             return
-        layout = self.replay_buffer.layout
+        layout = self.retrieval.layout
         self.policy_kwargs = {
             "features_extractor_class": PastStateExtractor,
             "features_extractor_kwargs": {
@@ -259,10 +246,10 @@ class ERSAC(SAC):
         if isinstance(observation, dict):
             raise ValueError("ERSAC expects flat Box observations; got a dict.")
         observation = np.asarray(observation, dtype=np.float32)
-        if self.replay_buffer.memory.n_slots == 0 and not self._warned_empty_memory:
+        if self.retrieval.memory.n_slots == 0 and not self._warned_empty_memory:
             warnings.warn("ERSAC's episodic memory is empty: acting with an all-masked past-state block.", stacklevel=3)
             self._warned_empty_memory = True
-        expanded = self.replay_buffer.expand_observations(observation)
+        expanded = self.retrieval.expand_observations(observation)
         return expanded[0] if observation.ndim == 1 else expanded
 
     def predict(
@@ -283,7 +270,8 @@ class ERSAC(SAC):
             self.logger.record(f"ersac/{name}", value)
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_warned_empty_memory"]
+        # the retrieval is saved as its own archive member (see save)
+        return [*super()._excluded_save_params(), "_warned_empty_memory", "retrieval"]
 
     # --------------------------------------------------------------- save/load
     def save(
@@ -296,7 +284,7 @@ class ERSAC(SAC):
         archive_bytes = io.BytesIO()
         super().save(archive_bytes, exclude=exclude, include=include)
         with zipfile.ZipFile(archive_bytes, mode="a") as archive, archive.open(MEMORY_FILE, mode="w") as member:
-            th.save(self.replay_buffer.memory.state_dict(), member)
+            th.save(self.retrieval.memory.state_dict(), member)
         with open_path(path, "w", verbose=0, suffix="zip") as file:
             file.write(archive_bytes.getvalue())
 
@@ -336,16 +324,10 @@ class ERSAC(SAC):
         rows = self.replay_buffer.buffer_size
         if (memory.capacity, memory.n_columns) != (rows, self.n_envs):  # loaded for another n_envs
             memory = memory.relaid(rows, self.n_envs)
-        self.replay_buffer.memory = memory
+        self.retrieval.memory = memory  # the buffer reads the same retrieval
 
     def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
+        """Load a buffer saved by ``save_replay_buffer``, with its memory, which acting then uses too."""
         super().load_replay_buffer(path, truncate_last_traj)
-        if not isinstance(self.replay_buffer, EpisodicReplayBuffer):
-            raise ValueError(
-                f"{path} holds a {type(self.replay_buffer).__name__}, not an EpisodicReplayBuffer saved by ERSAC."
-            )
-        memory = self.replay_buffer.memory
-        if memory.device != self.device:  # SB3 moves the buffer's device; the memory follows
-            self.replay_buffer.memory = EpisodicMemory.from_state_dict(memory.state_dict(), self.device)
-        # The next transitions start new episodes in the memory.
-        self.replay_buffer.memory.start_new_episodes()
+        restore_memory_of_loaded_buffer(self, path, EpisodicReplayBuffer)
+        self.retrieval = self.replay_buffer.retrieval

@@ -1,0 +1,82 @@
+"""Argument checks shared by ERSAC, EMAC and their replay buffers: each refusal is one sentence that
+says what is wrong and what to do."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from stable_baselines3.common.type_aliases import GymEnv
+from stable_baselines3.common.vec_env import VecEnv, unwrap_vec_normalize
+
+
+def check_box_spaces(algo: str, observation_space: spaces.Space, action_space: spaces.Space) -> None:
+    """Raise one clear sentence unless both spaces are flat ``Box`` spaces."""
+    if not isinstance(action_space, spaces.Box):
+        raise ValueError(f"{algo} needs a Box action space; got {action_space}. Use SB3's DQN or PPO for discrete actions.")
+    if not isinstance(observation_space, spaces.Box):
+        raise ValueError(
+            f"{algo} needs a Box observation space; got {observation_space}. "
+            "Flatten Dict/Discrete observations with a gymnasium wrapper (e.g. FlattenObservation) first."
+        )
+    if len(observation_space.shape) != 1:
+        raise ValueError(
+            f"{algo} needs flat vector observations; got shape {observation_space.shape} (images are not supported). "
+            "Wrap the env with gymnasium.wrappers.FlattenObservation or use a vector-state version of the task."
+        )
+
+
+def check_number(name: str, value: Any, low: float = -math.inf, high: float = math.inf) -> None:
+    """Raise one sentence unless ``value`` is a finite real number in ``[low, high]``."""
+    ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+    if not ok or not math.isfinite(value) or not low <= value <= high:
+        if math.isfinite(low) and math.isfinite(high):
+            bounds = f" in [{low:g}, {high:g}]"
+        elif math.isfinite(low):
+            bounds = f" of at least {low:g}"
+        else:
+            bounds = ""
+        raise ValueError(f"{name} must be a finite number{bounds}; got {value!r}.")
+
+
+def check_memory_usage(algo: str, optimize_memory_usage: bool) -> None:
+    """The memory needs every next observation, which SB3's memory-optimised buffer does not keep."""
+    if optimize_memory_usage:
+        raise ValueError(
+            f"{algo} does not support optimize_memory_usage=True: the memory needs every next observation. "
+            "Set optimize_memory_usage=False."
+        )
+
+
+def check_positive_int(name: str, value: Any) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ValueError(f"{name} must be an integer of at least 1; got {value!r}.")
+
+
+def check_vec_normalize(algo: str, env: GymEnv | None) -> None:
+    """Refuse observation normalisation: keys are computed on raw observations."""
+    vec_normalize = unwrap_vec_normalize(env) if isinstance(env, VecEnv) else None
+    if vec_normalize is not None and vec_normalize.norm_obs:
+        raise ValueError(
+            f"{algo} does not support VecNormalize(norm_obs=True): memory keys are computed on raw observations. "
+            "Use VecNormalize(env, norm_obs=False, norm_reward=True) or no VecNormalize."
+        )
+
+
+def check_off_policy_options(
+    algo: str, n_steps: int, optimize_memory_usage: bool, replay_buffer_class: Any, required: type
+) -> None:
+    if n_steps != 1:
+        raise ValueError(
+            f"{algo} does not support n_steps={n_steps}: the episodic memory uses one-step transitions. Set n_steps=1."
+        )
+    check_memory_usage(algo, optimize_memory_usage)
+    if replay_buffer_class is not None and not (
+        isinstance(replay_buffer_class, type) and issubclass(replay_buffer_class, required)
+    ):
+        raise ValueError(
+            f"{algo} needs an episodic replay buffer; got replay_buffer_class={replay_buffer_class!r}. "
+            f"Leave replay_buffer_class=None (it defaults to {required.__name__}) or pass a subclass of it."
+        )
