@@ -132,12 +132,21 @@ class CellIndex:
     :param min_keys: below this many stored keys, no cells: every search reads all keys
     :param probe: cells read first by a search, nearest lower bound first
     :param seed: seed of the k-means initialisation
+    :param ball_radius: per slot, the radius of its ball for :meth:`within` (the memory's list bounds),
+        read in place; raise :meth:`raise_reach` whenever entries grow
     """
 
     def __init__(
-        self, keys: th.Tensor, cell_size: int | None = None, min_keys: int = 2048, probe: int = 8, seed: int = 0
+        self,
+        keys: th.Tensor,
+        cell_size: int | None = None,
+        min_keys: int = 2048,
+        probe: int = 8,
+        seed: int = 0,
+        ball_radius: th.Tensor | None = None,
     ) -> None:
         self.keys = keys
+        self.ball_radius = ball_radius
         self.cell_size = cell_size
         self.min_keys = min_keys
         self.probe = probe
@@ -151,6 +160,9 @@ class CellIndex:
         self.members = th.full((0, 0), -1, dtype=th.long, device=device)  # (cells, width), -1: empty
         self.cell_of = th.full((n_total,), -1, dtype=th.long, device=device)
         self.to_centre = th.zeros(n_total, device=device)  # each indexed key's distance to its cell's centre
+        # per cell, >= max over members of (distance to the centre + ball radius): no member's ball
+        # holds a point farther than this from the centre
+        self.reach = th.zeros(0, device=device)
         self.position = th.full((n_total,), -1, dtype=th.long, device=device)
         self.writes_since_fit = 0
         self.keys_at_fit = 0
@@ -180,6 +192,7 @@ class CellIndex:
         to_centre = (keys - self.centres[cell]).norm(dim=1)
         self.to_centre[slots] = to_centre
         self.radius[cell] = th.maximum(self.radius[cell], to_centre)
+        self.raise_reach(slots)
         for slot, c in zip(slots.tolist(), cell.tolist()):
             position = int(self.count[c])
             if position == self.members.shape[1]:
@@ -216,6 +229,7 @@ class CellIndex:
         self.cell_of[:n], self.position[:n] = cell, position
         self.to_centre[:n] = (keys - centres[cell]).norm(dim=1)
         self.radius = th.zeros(n_cells, device=device).scatter_reduce_(0, cell, self.to_centre[:n], reduce="amax")
+        self.recompute_reach()
         self.keys_at_fit, self.writes_since_fit = n, 0
         self.fits += 1
 
@@ -264,20 +278,33 @@ class CellIndex:
             index[rows], distance[rows] = k_nearest(self.keys, queries[rows], self._members_of(needed), k, row_exclusion)
         return index, distance
 
-    def within(self, query: th.Tensor, radius: th.Tensor, cell_radius: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        """Slots ``j`` with ``|query - k_j| <= radius[j]``, and those distances.
+    def recompute_reach(self) -> None:
+        """Every cell's reach from its members' current ball radii (after radii shrank or were all reset)."""
+        self.reach = th.full((self.members.shape[0],), -math.inf, device=self.keys.device)
+        self.raise_reach(th.arange(self.n_keys, device=self.keys.device))
 
-        ``radius`` is per slot; ``cell_radius[c]`` must be at least the largest ``radius`` of cell
-        ``c``'s members (see :meth:`cell_maximum`). Without cells, every key is read.
+    def raise_reach(self, slots: th.Tensor) -> None:
+        """The ball radii of ``slots`` may have grown: keep their cells' reach above them."""
+        if self.ball_radius is None or not self.active:
+            return
+        cells = self.cell_of[slots]
+        placed = cells >= 0
+        extent = self.to_centre[slots][placed] + self.ball_radius[slots][placed]
+        self.reach.scatter_reduce_(0, cells[placed], extent, reduce="amax")
+
+    def within(self, query: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """Slots ``j`` whose ball holds the query, ``|query - k_j| <= ball_radius[j]``, and those distances.
+
+        A cell is read only if the query is within its reach of its centre, and a member's key only if
+        ``| |q - c| - |k - c| | <= ball_radius`` (a lower bound on ``|q - k|``). Without cells, every key is read.
         """
+        radius = self.ball_radius
         if self.active:
             to_cells = th.cdist(query.unsqueeze(0), self.centres, compute_mode="donot_use_mm_for_euclid_dist")[0]
-            lower = to_cells * (1 - _BOUND_SLACK) - (1 + _BOUND_SLACK) * self.radius - 1e-6
-            cells = th.nonzero((lower <= cell_radius) & (self.count > 0)).flatten()
+            cells = th.nonzero(to_cells * (1 - _BOUND_SLACK) - 1e-6 <= self.reach * (1 + _BOUND_SLACK)).flatten()
             slots = self.members[cells]
             held = slots >= 0
             slots = slots.clamp_min(0)
-            # per member, | |q - c| - |k - c| | <= |q - k|: most members are ruled out without reading their key
             gap = (to_cells[cells].unsqueeze(1) - self.to_centre[slots]).abs() * (1 - _BOUND_SLACK) - 1e-6
             slots = slots[held & (gap <= radius[slots])]
         else:
@@ -285,15 +312,6 @@ class CellIndex:
         distance = exact_distance(self.keys, slots.unsqueeze(0), query.unsqueeze(0))[0]
         inside = distance <= radius[slots]
         return slots[inside], distance[inside]
-
-    def cell_maximum(self, per_slot: th.Tensor) -> th.Tensor:
-        """Per cell, the largest value of ``per_slot`` over its members."""
-        n = self.n_keys
-        out = th.full((self.members.shape[0],), -math.inf, device=per_slot.device)
-        if n:
-            indexed = self.cell_of[:n] >= 0
-            out.scatter_reduce_(0, self.cell_of[:n][indexed], per_slot[:n][indexed], reduce="amax")
-        return out
 
 
 def _nearest_rows(points: th.Tensor, centres: th.Tensor) -> th.Tensor:

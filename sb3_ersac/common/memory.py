@@ -122,12 +122,12 @@ class EpisodicMemory:
         self.cache_index = {key: th.full((n_slots, length), -1, dtype=th.long, **kw) for key in self.cached_keys}
         self.cache_distance = {key: th.full((n_slots, length), math.inf, **kw) for key in self.cached_keys}
         self.cache_bound = {key: th.full((n_slots,), math.inf, **kw) for key in self.cached_keys}
-        # The search index of each cached key, and per cell of it the largest bound of its members'
-        # lists (kept an upper bound: raised when a bound grows, recomputed when the cells are refitted).
+        # The search index of each cached key; its balls are the lists' bounds (which lists a new key enters).
         index_kwargs = {"seed": int(seed), **(index_kwargs or {})}
-        self.indexes = {key: CellIndex(self._key_table(key), **index_kwargs) for key in self.cached_keys}
-        self._cell_bound = {key: th.full((0,), math.inf, **kw) for key in self.cached_keys}
-        self._cell_fits = {key: -1 for key in self.cached_keys}
+        self.indexes = {
+            key: CellIndex(self._key_table(key), ball_radius=self.cache_bound[key], **index_kwargs)
+            for key in self.cached_keys
+        }
         self._cache_deferred = False
 
         self.open_episode = th.arange(n_columns, dtype=th.long)  # per column, on the CPU
@@ -298,14 +298,13 @@ class EpisodicMemory:
         for key in self.cached_keys:
             index = self.indexes[key]
             index.update(new, self.n_slots)
-            self._sync_cell_bound(key)
             if old_keys is not None:
                 for j in range(new.numel()):
                     self._drop_from_lists(key, new[j], old_keys[key][j])
             keys = self._key_table(key)
             self._search_lists(key, new, episode, step)
             for j in range(new.numel()):
-                rows, distance = index.within(keys[new[j]], self.cache_bound[key], self._cell_bound[key])
+                rows, distance = index.within(keys[new[j]])
                 # strictly nearer than the bound; not its own episode's earlier slots, nor this write's slots
                 keep = (distance < self.cache_bound[key][rows]) & (self.episode.view(-1)[rows] != episode[j])
                 keep &= (rows.unsqueeze(1) != new).all(1)
@@ -320,20 +319,7 @@ class EpisodicMemory:
         self.cache_index[key][slots] = index[:, :length]
         self.cache_distance[key][slots] = found.distance[:, :length]
         self.cache_bound[key][slots] = found.distance[:, length]
-        self._raise_cell_bound(key, slots)
-
-    def _sync_cell_bound(self, key: KeyName) -> None:
-        index = self.indexes[key]
-        if index.fits != self._cell_fits[key]:  # new cells: recompute their largest bounds
-            self._cell_bound[key] = index.cell_maximum(self.cache_bound[key])
-            self._cell_fits[key] = index.fits
-
-    def _raise_cell_bound(self, key: KeyName, slots: th.Tensor) -> None:
-        index = self.indexes[key]
-        if index.active:
-            cells = index.cell_of[slots]
-            placed = cells >= 0
-            self._cell_bound[key].scatter_reduce_(0, cells[placed], self.cache_bound[key][slots][placed], reduce="amax")
+        self.indexes[key].raise_reach(slots)
 
     @contextmanager
     def deferred_cache_updates(self) -> Iterator[None]:
@@ -354,8 +340,6 @@ class EpisodicMemory:
             if self.n_slots >= index.min_keys:
                 index.fit()
             self.cache_bound[key].fill_(math.inf)
-            self._cell_bound[key] = th.full((index.members.shape[0],), math.inf, device=self.device)
-            self._cell_fits[key] = index.fits
             if index.active:
                 groups = [index.members[cell][: int(index.count[cell])] for cell in range(index.members.shape[0])]
             else:
@@ -364,14 +348,14 @@ class EpisodicMemory:
                 slots = slots[slots >= 0]
                 if slots.numel():
                     self._search_lists(key, slots, *self.slot_meta(slots))
-            self._cell_bound[key] = index.cell_maximum(self.cache_bound[key])
+            index.recompute_reach()
 
     def _drop_from_lists(self, key: KeyName, slot: th.Tensor, old_key: th.Tensor) -> None:
         """Remove the overwritten ``slot`` (whose key was ``old_key``) from every list; search again
         where fewer than K remain. A list holds only entries within its bound, so the lists that can
         hold the slot are those whose bound the old key is within."""
         index, distance, bound = self.cache_index[key], self.cache_distance[key], self.cache_bound[key]
-        rows, _ = self.indexes[key].within(old_key, bound, self._cell_bound[key])
+        rows, _ = self.indexes[key].within(old_key)
         held = index[rows] == slot  # (rows, length)
         hit = held.any(1)
         rows, held = rows[hit], held[hit]
@@ -528,7 +512,6 @@ class EpisodicMemory:
             index.n_keys = memory.n_slots
             if index.n_keys >= index.min_keys:
                 index.fit()
-            memory._sync_cell_bound(key)
         memory.next_episode_id = int(state["next_episode_id"])
         memory.start_new_episodes()
         return memory
