@@ -143,3 +143,22 @@ def test_training_with_the_neighbor_cache_equals_training_with_brute_force():
     fast, brute = train(True), train(False)
     for name, value in fast.items():
         assert th.equal(value, brute[name]), name
+
+
+def test_predict_accepts_the_shapes_sac_accepts_and_refuses_the_others_with_sb3s_message():
+    model = ERSAC("MlpPolicy", "Pendulum-v1", buffer_size=200, learning_starts=10, seed=0)
+    model.learn(20)
+    assert model.predict(np.zeros(3, np.float32))[0].shape == (1,)
+    assert model.predict(np.zeros((1, 3), np.float32))[0].shape == (1, 1)
+    assert model.predict(np.zeros((4, 3), np.float32))[0].shape == (4, 1)
+    for wrong in (np.zeros(6, np.float32), np.zeros((1, 6), np.float32), np.zeros((3, 1), np.float32), np.zeros(4)):
+        with pytest.raises(ValueError, match="Unexpected observation shape"):
+            model.predict(wrong)
+
+
+def test_negative_eta_warns_and_tensorboard_runs_are_named_ersac(tmp_path):
+    with pytest.warns(UserWarning, match="eta=-0.5"):
+        ERSAC("MlpPolicy", "Pendulum-v1", eta=-0.5, buffer_size=100)
+    model = ERSAC("MlpPolicy", "Pendulum-v1", buffer_size=200, learning_starts=10, tensorboard_log=str(tmp_path), seed=0)
+    model.learn(20)
+    assert [p.name for p in tmp_path.iterdir()] == ["ERSAC_1"]

@@ -18,7 +18,8 @@ from stable_baselines3.common.base_class import maybe_make_env
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.save_util import open_path
-from stable_baselines3.common.type_aliases import GymEnv, Schedule
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.utils import is_vectorized_observation
 
 from sb3_ersac.common.buffers import EpisodicReplayBuffer, restore_memory_of_loaded_buffer
 from sb3_ersac.common.checks import check_box_spaces, check_off_policy_options, check_vec_normalize
@@ -167,6 +168,12 @@ class ERSAC(SAC):
             device=device,
             _init_setup_model=False,
         )
+        if isinstance(eta, (int, float)) and eta < 0:
+            warnings.warn(
+                f"ERSAC got eta={eta}: a negative weight subtracts the neighbours' returns from the reward, which is "
+                "almost surely not meant (the paper uses 0.25 to 1). Use eta >= 0.",
+                stacklevel=2,
+            )
         self.eta = eta
         self.n_neighbors = n_neighbors
         self.key_dim = key_dim
@@ -246,11 +253,13 @@ class ERSAC(SAC):
         if isinstance(observation, dict):
             raise ValueError("ERSAC expects flat Box observations; got a dict.")
         observation = np.asarray(observation, dtype=np.float32)
+        # SB3's own check, against the env's space: wrong shapes get SB3's "Unexpected observation shape"
+        vectorized = is_vectorized_observation(observation, self.observation_space)
         if self.retrieval.memory.n_slots == 0 and not self._warned_empty_memory:
             warnings.warn("ERSAC's episodic memory is empty: acting with an all-masked past-state block.", stacklevel=3)
             self._warned_empty_memory = True
-        expanded = self.retrieval.expand_observations(observation)
-        return expanded[0] if observation.ndim == 1 else expanded
+        expanded = self.retrieval.expand_observations(observation.reshape(-1, self.retrieval.layout.obs_dim))
+        return expanded if vectorized else expanded[0]
 
     def predict(
         self,
@@ -263,6 +272,25 @@ class ERSAC(SAC):
         if self.use_past_state:
             observation = self.expand_observation(observation)  # type: ignore[arg-type]
         return self.policy.predict(observation, state, episode_start, deterministic)
+
+    def learn(  # type: ignore[override]
+        self: SelfERSAC,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 4,
+        tb_log_name: str = "ERSAC",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfERSAC:
+        """SAC's ``learn``; TensorBoard runs are named ``ERSAC_<n>``, so they stand apart from SAC's."""
+        return super().learn(
+            total_timesteps=total_timesteps,
+            callback=callback,
+            log_interval=log_interval,
+            tb_log_name=tb_log_name,
+            reset_num_timesteps=reset_num_timesteps,
+            progress_bar=progress_bar,
+        )
 
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         super().train(gradient_steps, batch_size)
