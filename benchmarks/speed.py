@@ -3,7 +3,7 @@
     python benchmarks/speed.py                        # Hopper-v5, 100k stored transitions
     python benchmarks/speed.py --fill 1000000 --buffer-size 1000000
     python benchmarks/speed.py --device cuda
-    python benchmarks/speed.py --retrieval-only       # the memory's queries alone, N in {10k, 100k, 1M}
+    python benchmarks/speed.py --retrieval-only --sizes 10000 100000 1000000   # the memory alone, per size
 
 Both agents get the same settings (paper Table 2: batch 256, 256-256 networks, lr 1e-3,
 ent_coef auto_0.1) and the same pre-filled buffer (random-action transitions of the task), so
@@ -16,6 +16,7 @@ transition, sampling a batch, the gradient step less its sampling), alternating 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import platform
 import resource
@@ -52,20 +53,12 @@ def prefill(model, data: dict[str, np.ndarray]) -> float:
     start = time.perf_counter()
     buffer = model.replay_buffer
     memory = getattr(buffer, "memory", None)
-    context = memory.deferred_cache_updates() if memory is not None else _null()
+    context = memory.deferred_cache_updates() if memory is not None else contextlib.nullcontext()
     with context:
         for i in range(len(data["obs"])):
             infos = [{"TimeLimit.truncated": bool(data["truncated"][i][0])}]
             buffer.add(data["obs"][i], data["next_obs"][i], data["action"][i], data["reward"][i], data["done"][i], infos)
     return time.perf_counter() - start
-
-
-class _null:
-    def __enter__(self):
-        return None
-
-    def __exit__(self, *args):
-        return False
 
 
 def time_parts(models: dict, batch_size: int, repeats: int = 100, rounds: int = 3) -> dict[str, float]:
@@ -131,8 +124,10 @@ def train_benchmark(args: argparse.Namespace) -> dict:
     steps = max(1, args.steps // args.chunk) * args.chunk
     parts = time_parts(models, args.batch_size)
     memory = models["ersac"].replay_buffer.memory
-    memory_bytes = sum(t.numel() * t.element_size() for t in vars(memory).values() if isinstance(t, th.Tensor))
-    memory_bytes += sum(t.numel() * t.element_size() for d in vars(memory).values() if isinstance(d, dict) for t in d.values())
+    tensors = [t for t in vars(memory).values() if isinstance(t, th.Tensor)]
+    tensors += [t for d in vars(memory).values() if isinstance(d, dict) for t in d.values() if isinstance(t, th.Tensor)]
+    tensors += [t for index in memory.indexes.values() for t in vars(index).values() if isinstance(t, th.Tensor)]
+    memory_bytes = sum(t.numel() * t.element_size() for t in tensors)
     result = {
         "env": args.env,
         "gym_version": gym.__version__,
@@ -155,51 +150,65 @@ def train_benchmark(args: argparse.Namespace) -> dict:
     return result
 
 
-def time_memory(memory: EpisodicMemory, obs: th.Tensor, act: th.Tensor, rng: np.random.Generator, batch: int) -> dict:
-    """Milliseconds of each retrieval operation on a filled memory."""
-    n = memory.capacity
+def time_memory(memory: EpisodicMemory, data: dict[str, np.ndarray], rng: np.random.Generator, batch: int) -> dict:
+    """Milliseconds of each retrieval operation on a filled memory (state key; the write keeps both keys' lists)."""
+    n = memory.n_slots
     slots = th.as_tensor(rng.integers(0, n, size=batch), device=memory.device)
     episode, step = memory.slot_meta(slots)
     queries = memory.keys("state")[slots]
+    brute = EpisodicMemory(memory.capacity, 1, memory.obs_dim, memory.action_dim, memory.key_dim, device=memory.device)
+    brute.state_keys, brute.episode, brute.step, brute.n_rows_written = (
+        memory.state_keys, memory.episode, memory.step, memory.n_rows_written
+    )
+    obs = th.as_tensor(data["obs"][:, 0], dtype=th.float32)
+    act = th.as_tensor(data["action"][:, 0], dtype=th.float32)
     rows = iter(range(10**9))
 
     def overwrite_one_row() -> None:
         i = next(rows) % n
-        memory.write(i, obs[i], act[i], th.zeros(1), th.tensor([False]))
+        memory.write(i, obs[i : i + 1], act[i : i + 1], th.zeros(1), th.tensor([False]))
 
     operations = {
-        "brute_force_batch_ms": lambda: memory.nearest(queries, "state", 2, episode, step),
+        "brute_force_batch_ms": lambda: brute.nearest(queries, "state", 2, episode, step),
         "cached_batch_ms": lambda: memory.slot_neighbors(slots, "state"),
-        "write_with_cache_update_ms": overwrite_one_row,
-        "act_query_ms": lambda: memory.nearest(queries[:1], "state", 2),
+        "write_with_list_upkeep_ms": overwrite_one_row,
+        "act_query_ms": lambda: memory.nearest(queries[next(rows) % batch :][:1], "state", 2),
     }
     timings = {}
     for name, operation in operations.items():
         operation()
+        repeats = 5 if name.startswith("brute") else 200
         start = time.perf_counter()
-        for _ in range(20):
+        for _ in range(repeats):
             operation()
         if memory.device.type == "cuda":
             th.cuda.synchronize()
-        timings[name] = (time.perf_counter() - start) / 20 * 1e3
+        timings[name] = (time.perf_counter() - start) / repeats * 1e3
     return timings
 
 
 def retrieval_benchmark(args: argparse.Namespace) -> dict:
-    """The memory alone, on random 11-d states and 3-d actions (Hopper's sizes), 10-d keys."""
+    """The memory alone, on random-action transitions of the task (states as they come: trajectories), 10-d keys,
+    K = 2, both keys' lists kept; filled under deferred updates (the bulk build), then timed."""
     rng = np.random.default_rng(args.seed)
+    data = random_transitions(args.env, max(args.sizes), args.seed)
+    obs_dim, action_dim = data["obs"].shape[-1], data["action"].shape[-1]
     results = {}
     for n in args.sizes:
-        memory = EpisodicMemory(n, 1, 11, 3, 10, device=args.device, n_neighbors=2, cached_keys=("state", "state_action"))
-        obs = th.as_tensor(rng.normal(size=(n, 1, 11)), dtype=th.float32)
-        act = th.as_tensor(rng.uniform(-1, 1, size=(n, 1, 3)), dtype=th.float32)
+        memory = EpisodicMemory(
+            n, 1, obs_dim, action_dim, 10, device=args.device, n_neighbors=2, cached_keys=("state", "state_action")
+        )
+        obs = th.as_tensor(data["obs"][:n], dtype=th.float32)
+        act = th.as_tensor(data["action"][:n], dtype=th.float32)
+        ends = th.as_tensor(data["done"][:n])
         start = time.perf_counter()
-        with memory.deferred_cache_updates(block_size=1024):
+        with memory.deferred_cache_updates():
             for i in range(n):
-                memory.write(i, obs[i], act[i], th.zeros(1), th.tensor([i % 1000 == 999]))
+                memory.write(i, obs[i], act[i], th.zeros(1), ends[i])
         build = time.perf_counter() - start
-        results[n] = {**time_memory(memory, obs, act, rng, args.batch_size), "cache_build_s": build}
-    return {"device": args.device, "threads": th.get_num_threads(), "batch_size": args.batch_size, "sizes": results}
+        results[n] = {**time_memory(memory, data, rng, args.batch_size), "bulk_build_s": build}
+    return {"env": args.env, "device": args.device, "threads": th.get_num_threads(), "batch_size": args.batch_size,
+            "sizes": results}  # fmt: skip
 
 
 def main() -> None:
