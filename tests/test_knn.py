@@ -158,3 +158,22 @@ def test_act_time_weights_of_a_state_do_not_depend_on_the_batch():
     for b in range(4):
         alone = buffer.expand_observations(states[b : b + 1])
         np.testing.assert_allclose(alone[0], together[b], rtol=1e-6, atol=1e-7)
+
+
+def test_bulk_build_with_cells_then_without_equals_incremental_writes():
+    """Between the bulk build's threshold and min_keys, the build uses cells and then drops them."""
+    rng = np.random.default_rng(6)
+    incremental = EpisodicMemory(1100, 2, 3, 1, 3, n_neighbors=2, cached_keys=("state",))
+    bulk = EpisodicMemory(1100, 2, 3, 1, 3, n_neighbors=2, cached_keys=("state",))
+    state = rng.bit_generator.state
+    fill_random(incremental, 1100, rng)
+    rng.bit_generator.state = state
+    with bulk.deferred_cache_updates():
+        fill_random(bulk, 1100, rng)
+    assert bulk.n_slots == 2200 and not bulk.indexes["state"].active  # fitted for the build, then cleared
+    slots = th.arange(bulk.n_slots)
+    assert th.equal(incremental.slot_neighbors(slots, "state").index, bulk.slot_neighbors(slots, "state").index)
+    fill_random(bulk, 50, rng)  # and writes go on without cells
+    episode, step = bulk.slot_meta(slots)
+    reference = bulk.nearest(bulk.keys("state"), "state", 2, episode, step)
+    assert th.equal(bulk.slot_neighbors(slots, "state").index, reference.index)

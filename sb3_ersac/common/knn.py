@@ -84,14 +84,46 @@ def k_nearest(
     if n == 0 or batch == 0:
         return index, distance
     n_keep = min(k + _SHORTLIST_MARGIN, n)
+    if batch * n * keys.shape[1] <= _BLOCK_ELEMENTS:
+        # few enough to measure every candidate exactly: the shortlist is exact too
+        score = exact_distance(keys, candidates.unsqueeze(0).expand(batch, n), queries)
+        if exclusion is not None:
+            score.masked_fill_(exclusion.mask(candidates), math.inf)
+        top = th.topk(score, n_keep, dim=1, largest=False)
+        shortlist = candidates[top.indices].masked_fill(th.isinf(top.values), -1)
+    else:
+        shortlist = _float64_shortlist(keys, queries, candidates, n_keep, exclusion)
+    eligible = shortlist >= 0
+    shortlist_distance = exact_distance(keys, shortlist.clamp_min(0), queries).masked_fill(~eligible, math.inf)
+    shortlist, shortlist_distance = sort_neighbors(shortlist, shortlist_distance)
+    m = min(k, n_keep)
+    index[:, :m], distance[:, :m] = shortlist[:, :m], shortlist_distance[:, :m]
+    if n_keep < n:
+        # the last shortlisted entry ties the K-th: more such candidates may lie outside the shortlist
+        last, kth = shortlist_distance[:, -1], shortlist_distance[:, k - 1]
+        crowded = th.nonzero(th.isfinite(last) & (last <= kth * (1 + _BOUND_SLACK) + 1e-30)).flatten()
+        for row in crowded.tolist():
+            every = exact_distance(keys, candidates.unsqueeze(0), queries[row : row + 1])
+            if exclusion is not None:
+                every.masked_fill_(exclusion.rows(th.tensor([row], device=device)).mask(candidates), math.inf)
+            row_index, row_distance = sort_neighbors(candidates.unsqueeze(0), every)
+            index[row] = row_index[0, :k].masked_fill(th.isinf(row_distance[0, :k]), -1)
+            distance[row] = row_distance[0, :k]
+    return index, distance
+
+
+def _float64_shortlist(
+    keys: th.Tensor, queries: th.Tensor, candidates: th.Tensor, n_keep: int, exclusion: Exclusion | None
+) -> th.Tensor:
+    """``(B, n_keep)`` candidates by ``|q - k|^2 - |q|^2`` in float64 around the queries' mean (-1: none)."""
+    batch = queries.shape[0]
     origin = queries.double().mean(0)
     centred = queries.double() - origin
     best_score = best_index = None
     block = max(1, _BLOCK_ELEMENTS // batch)
-    for start in range(0, n, block):
+    for start in range(0, candidates.numel(), block):
         slots = candidates[start : start + block]
         stored = keys[slots].double() - origin
-        # |q - k|^2 - |q|^2, in float64 around the queries' mean: only a shortlist, ranked exactly below
         score = th.addmm((stored * stored).sum(1).unsqueeze(0), centred, stored.T, alpha=-2.0)
         if exclusion is not None:
             score.masked_fill_(exclusion.mask(slots), math.inf)
@@ -103,24 +135,7 @@ def k_nearest(
             merged = th.topk(th.cat([best_score, top.values], 1), n_keep, dim=1, largest=False)
             best_index = th.gather(th.cat([best_index, found], 1), 1, merged.indices)
             best_score = merged.values
-    eligible = th.isfinite(best_score)
-    shortlist_distance = exact_distance(keys, best_index, queries).masked_fill(~eligible, math.inf)
-    shortlist_index = best_index.masked_fill(~eligible, -1)
-    shortlist_index, shortlist_distance = sort_neighbors(shortlist_index, shortlist_distance)
-    m = min(k, n_keep)
-    index[:, :m], distance[:, :m] = shortlist_index[:, :m], shortlist_distance[:, :m]
-    if n_keep < n:
-        # the last shortlisted entry near the K-th: more such candidates may lie outside the shortlist
-        last, kth = shortlist_distance[:, -1], shortlist_distance[:, k - 1]
-        crowded = th.nonzero(th.isfinite(last) & (last <= kth * (1 + _BOUND_SLACK) + 1e-30)).flatten()
-        for row in crowded.tolist():
-            all_distance = exact_distance(keys, candidates.unsqueeze(0), queries[row : row + 1])
-            if exclusion is not None:
-                all_distance.masked_fill_(exclusion.rows(th.tensor([row], device=device)).mask(candidates), math.inf)
-            row_index, row_distance = sort_neighbors(candidates.unsqueeze(0), all_distance)
-            row_index = row_index[:, :k].masked_fill(~th.isfinite(row_distance[:, :k]), -1)
-            index[row], distance[row] = row_index[0], row_distance[0, :k]
-    return index, distance
+    return best_index.masked_fill(th.isinf(best_score), -1)
 
 
 class CellIndex:
@@ -129,7 +144,9 @@ class CellIndex:
     :param keys: ``(n_slots_total, key_dim)``; its rows change in place as the memory writes
     :param cell_size: keys per cell to aim for; ``None`` grows it with the memory, ``sqrt(n) / 8`` but at
         least 16, which balances the distances to every centre against the keys read in the nearest cells
-    :param min_keys: below this many stored keys, no cells: every search reads all keys
+    :param min_keys: below this many stored keys, no cells: every search reads all keys, which is
+        cheaper there (measured: reading all 100 000 keys beats the cells on writes; at 1 000 000 the
+        cells win; see docs/performance.md)
     :param probe: cells read first by a search, nearest lower bound first
     :param seed: seed of the k-means initialisation
     :param ball_radius: per slot, the radius of its ball for :meth:`within` (the memory's list bounds),
@@ -140,7 +157,7 @@ class CellIndex:
         self,
         keys: th.Tensor,
         cell_size: int | None = None,
-        min_keys: int = 2048,
+        min_keys: int = 250_000,
         probe: int = 8,
         seed: int = 0,
         ball_radius: th.Tensor | None = None,
@@ -232,6 +249,11 @@ class CellIndex:
         self.recompute_reach()
         self.keys_at_fit, self.writes_since_fit = n, 0
         self.fits += 1
+
+    def clear(self) -> None:
+        """Drop the cells: searches read every key until the next fit."""
+        self.centres = None
+        self.cell_of.fill_(-1)
 
     def _widen(self) -> None:
         width = self.members.shape[1] + max(16, self.members.shape[1] // 2)

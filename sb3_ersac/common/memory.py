@@ -30,6 +30,8 @@ KeyName = Literal["state", "state_action"]
 _CACHE_SLACK = 2
 # The NEC kernel 1 / (d^2 + delta).
 _INVERSE_DELTA = 1e-3
+# A bulk build searches one cell's slots at a time from this many stored keys on.
+_BULK_MIN_KEYS = 2048
 # The per-slot tables that hold what was stored (saved, loaded and relaid together).
 _STORED = ("observations", "actions", "rewards", "episode", "step", "episode_return", "state_keys", "state_action_keys")
 
@@ -337,7 +339,8 @@ class EpisodicMemory:
         for key in self.cached_keys:
             index = self.indexes[key]
             index.n_keys = self.n_slots
-            if self.n_slots >= index.min_keys:
+            # cells pay for one pass over many queries even where single writes are cheaper without them
+            if self.n_slots >= min(index.min_keys, _BULK_MIN_KEYS):
                 index.fit()
             self.cache_bound[key].fill_(math.inf)
             if index.active:
@@ -348,7 +351,10 @@ class EpisodicMemory:
                 slots = slots[slots >= 0]
                 if slots.numel():
                     self._search_lists(key, slots, *self.slot_meta(slots))
-            index.recompute_reach()
+            if self.n_slots < index.min_keys:
+                index.clear()
+            else:
+                index.recompute_reach()
 
     def _drop_from_lists(self, key: KeyName, slot: th.Tensor, old_key: th.Tensor) -> None:
         """Remove the overwritten ``slot`` (whose key was ``old_key``) from every list; search again
