@@ -163,8 +163,9 @@ def test_act_time_weights_of_a_state_do_not_depend_on_the_batch():
 def test_bulk_build_with_cells_then_without_equals_incremental_writes():
     """Between the bulk build's threshold and min_keys, the build uses cells and then drops them."""
     rng = np.random.default_rng(6)
-    incremental = EpisodicMemory(1100, 2, 3, 1, 3, n_neighbors=2, cached_keys=("state",))
-    bulk = EpisodicMemory(1100, 2, 3, 1, 3, n_neighbors=2, cached_keys=("state",))
+    no_cells = {"min_keys": 10_000}
+    incremental = EpisodicMemory(1100, 2, 3, 1, 3, n_neighbors=2, cached_keys=("state",), index_kwargs=no_cells)
+    bulk = EpisodicMemory(1100, 2, 3, 1, 3, n_neighbors=2, cached_keys=("state",), index_kwargs=no_cells)
     state = rng.bit_generator.state
     fill_random(incremental, 1100, rng)
     rng.bit_generator.state = state

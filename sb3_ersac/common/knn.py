@@ -144,9 +144,8 @@ class CellIndex:
     :param keys: ``(n_slots_total, key_dim)``; its rows change in place as the memory writes
     :param cell_size: keys per cell to aim for; ``None`` grows it with the memory, ``sqrt(n) / 8`` but at
         least 16, which balances the distances to every centre against the keys read in the nearest cells
-    :param min_keys: below this many stored keys, no cells: every search reads all keys, which is
-        cheaper there (measured: reading all 100 000 keys beats the cells on writes; at 1 000 000 the
-        cells win; see docs/performance.md)
+    :param min_keys: below this many stored keys, no cells: every search reads all keys (reading all
+        100 000 keys on every write measured 2.6x slower than the cells: see docs/performance.md)
     :param probe: cells read first by a search, nearest lower bound first
     :param seed: seed of the k-means initialisation
     :param ball_radius: per slot, the radius of its ball for :meth:`within` (the memory's list bounds),
@@ -157,7 +156,7 @@ class CellIndex:
         self,
         keys: th.Tensor,
         cell_size: int | None = None,
-        min_keys: int = 250_000,
+        min_keys: int = 2048,
         probe: int = 8,
         seed: int = 0,
         ball_radius: th.Tensor | None = None,

@@ -339,7 +339,7 @@ class EpisodicMemory:
         for key in self.cached_keys:
             index = self.indexes[key]
             index.n_keys = self.n_slots
-            # cells pay for one pass over many queries even where single writes are cheaper without them
+            # the build searches one cell's slots at a time, also where later writes go without cells
             if self.n_slots >= min(index.min_keys, _BULK_MIN_KEYS):
                 index.fit()
             self.cache_bound[key].fill_(math.inf)
