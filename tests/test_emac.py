@@ -424,3 +424,12 @@ def test_loading_another_buffer_type_is_refused(tmp_path):
 def test_emac_replay_buffer_alone_refuses_bad_spaces():
     with pytest.raises(ValueError, match="needs a Box action space"):
         EMACReplayBuffer(10, gym.spaces.Box(-1, 1, (3,)), gym.spaces.Discrete(2))
+
+
+def test_a_replay_buffer_saved_with_other_memory_settings_is_refused(tmp_path):
+    a = EMAC("MlpPolicy", "Pendulum-v1", **SMALL)
+    a.learn(120)
+    a.save_replay_buffer(tmp_path / "rb")
+    b = EMAC("MlpPolicy", "Pendulum-v1", **{**SMALL, "n_neighbors": 3})
+    with pytest.raises(ValueError, match="n_neighbors=2, but this model has n_neighbors=3"):
+        b.load_replay_buffer(tmp_path / "rb.pkl")

@@ -92,3 +92,23 @@ def test_replay_buffer_round_trip_and_resume(trained, tmp_path):
     loaded.learn(200, reset_num_timesteps=False)
     assert loaded.num_timesteps == 600
     assert restored.memory.n_slots == 600
+
+
+def test_a_replay_buffer_saved_with_other_memory_settings_is_refused(tmp_path):
+    a = ERSAC("MlpPolicy", "Pendulum-v1", buffer_size=1000, learning_starts=50, seed=0)
+    a.learn(100)
+    a.save_replay_buffer(tmp_path / "rb")
+    b = ERSAC("MlpPolicy", "Pendulum-v1", buffer_size=1000, n_neighbors=3, learning_starts=50, seed=0)
+    before = b.replay_buffer
+    with pytest.raises(ValueError, match="n_neighbors=2, but this model has n_neighbors=3"):
+        b.load_replay_buffer(tmp_path / "rb.pkl")
+    assert b.replay_buffer is before  # the model is left as it was
+    b.learn(60)
+
+
+def test_load_refuses_to_override_memory_settings(trained):
+    _, path = trained
+    with pytest.raises(ValueError, match="cannot override 'key_dim'"):
+        ERSAC.load(path, custom_objects={"key_dim": 4})
+    with pytest.raises(ValueError, match="cannot override 'n_neighbors'"):
+        ERSAC.load(path, n_neighbors=3)

@@ -80,3 +80,23 @@ def check_off_policy_options(
             f"{algo} needs an episodic replay buffer; got replay_buffer_class={replay_buffer_class!r}. "
             f"Leave replay_buffer_class=None (it defaults to {required.__name__}) or pass a subclass of it."
         )
+
+
+def check_no_memory_override(algo: str, names: tuple[str, ...], custom_objects: dict | None, kwargs: dict) -> None:
+    """``load`` must not override a setting the saved memory was built with: the two would disagree."""
+    for name in names:
+        if name in (custom_objects or {}) or name in kwargs:
+            raise ValueError(
+                f"{algo}.load cannot override {name!r}: the saved episodic memory was built with the saved value, "
+                f"and the model and its memory would disagree. Load without it, or train a new {algo} with that setting."
+            )
+
+
+def check_same_settings(path: Any, saved: dict[str, Any], model: dict[str, Any]) -> None:
+    """A replay buffer loaded into a model must have been saved with the model's memory settings."""
+    for name, value in model.items():
+        if saved.get(name) != value:
+            raise ValueError(
+                f"{path} was saved with {name}={saved.get(name)!r}, but this model has {name}={value!r}: a model and "
+                f"its episodic memory must agree. Load it into a model built with {name}={saved.get(name)!r}."
+            )

@@ -164,6 +164,18 @@ class EpisodicRetrieval:
         return self.past_state(obs, neighbors, None, None).cpu().numpy()
 
 
+def retrieval_settings(retrieval: EpisodicRetrieval) -> dict:
+    """The settings a model and its retrieval must agree on, as ERSAC names them."""
+    memory = retrieval.memory
+    return {
+        "eta": retrieval.eta, "n_neighbors": retrieval.n_neighbors, "key_dim": memory.key_dim,
+        "trajectory_length": retrieval.trajectory_length, "return_horizon": retrieval.return_horizon,
+        "neighbor_weighting": retrieval.neighbor_weighting, "reward_key": retrieval.reward_key,
+        "use_past_state": retrieval.use_past_state, "buffer_size": memory.capacity * memory.n_columns,
+        "n_envs": memory.n_columns,
+    }  # fmt: skip
+
+
 def check_settings(
     eta: float,
     n_neighbors: int,

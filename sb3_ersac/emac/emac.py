@@ -22,7 +22,7 @@ from stable_baselines3.td3.td3 import TD3
 from torch.nn import functional as F
 
 from sb3_ersac.common.buffers import restore_memory_of_loaded_buffer
-from sb3_ersac.common.checks import check_box_spaces, check_number, check_off_policy_options
+from sb3_ersac.common.checks import check_box_spaces, check_number, check_off_policy_options, check_same_settings
 from sb3_ersac.emac.buffers import EMACReplayBuffer
 from sb3_ersac.emac.policies import MlpPolicy
 
@@ -284,5 +284,18 @@ class EMAC(TD3):
 
     def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
         """Load a buffer saved by ``save_replay_buffer``, with its memory; the next transitions start new episodes."""
+        previous = self.replay_buffer
         super().load_replay_buffer(path, truncate_last_traj)
-        restore_memory_of_loaded_buffer(self, path, EMACReplayBuffer)
+        try:
+            restore_memory_of_loaded_buffer(self, path, EMACReplayBuffer)
+            buffer = self.replay_buffer
+            saved = {name: getattr(buffer, name) for name in ("n_neighbors", "return_priority", "include_self", "temperature")}
+            saved["key_dim"] = buffer.memory.key_dim
+            mine = {
+                "n_neighbors": self.n_neighbors, "return_priority": float(self.return_priority),
+                "include_self": bool(self.include_self), "temperature": self.temperature, "key_dim": self.key_dim,
+            }  # fmt: skip
+            check_same_settings(path, saved, mine)
+        except ValueError:
+            self.replay_buffer = previous
+            raise

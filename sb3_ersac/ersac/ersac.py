@@ -22,13 +22,24 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 from stable_baselines3.common.utils import is_vectorized_observation
 
 from sb3_ersac.common.buffers import EpisodicReplayBuffer, restore_memory_of_loaded_buffer
-from sb3_ersac.common.checks import check_box_spaces, check_off_policy_options, check_vec_normalize
+from sb3_ersac.common.checks import (
+    check_box_spaces,
+    check_no_memory_override,
+    check_off_policy_options,
+    check_same_settings,
+    check_vec_normalize,
+)
 from sb3_ersac.common.memory import EpisodicMemory
-from sb3_ersac.common.retrieval import RETRIEVAL_BUFFER_KWARGS, EpisodicRetrieval
+from sb3_ersac.common.retrieval import RETRIEVAL_BUFFER_KWARGS, EpisodicRetrieval, retrieval_settings
 from sb3_ersac.ersac.policies import ERSACPolicy, PastStateExtractor
 
 SelfERSAC = TypeVar("SelfERSAC", bound="ERSAC")
 
+# What the saved memory was built with: load cannot override these.
+MEMORY_SETTINGS = (
+    "eta", "n_neighbors", "key_dim", "trajectory_length", "return_horizon", "neighbor_weighting", "reward_key",
+    "use_past_state", "past_features_dim", "buffer_size",
+)  # fmt: skip
 # Not ".pth": SB3 loads every .pth member of the archive as module parameters.
 MEMORY_FILE = "episodic_memory.pt"
 
@@ -327,7 +338,11 @@ class ERSAC(SAC):
         force_reset: bool = True,
         **kwargs,
     ) -> SelfERSAC:
-        """Load like SB3 and restore the saved episodic memory, so the model acts as before saving."""
+        """Load like SB3 and restore the saved episodic memory, so the model acts as before saving.
+
+        The memory's settings (``eta``, ``n_neighbors``, ``key_dim``, ...) and ``buffer_size`` cannot be
+        overridden here, through ``custom_objects`` or keyword arguments: the saved memory has its own."""
+        check_no_memory_override("ERSAC", MEMORY_SETTINGS, custom_objects, kwargs)
         model = super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
         with open_path(path, "r", verbose=0, suffix="zip") as file:
             file.seek(0)
@@ -343,7 +358,7 @@ class ERSAC(SAC):
 
     def _restore_memory(self, state: dict) -> None:
         saved_size = state["capacity"] * state["n_columns"]
-        if saved_size != self.buffer_size:
+        if saved_size != max(self.buffer_size // state["n_columns"], 1) * state["n_columns"]:
             raise ValueError(
                 f"The saved memory holds {saved_size} transitions, but the loaded model has buffer_size="
                 f"{self.buffer_size}. Load with the saved buffer_size (do not override it)."
@@ -355,7 +370,25 @@ class ERSAC(SAC):
         self.retrieval.memory = memory  # the buffer reads the same retrieval
 
     def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
-        """Load a buffer saved by ``save_replay_buffer``, with its memory, which acting then uses too."""
+        """Load a buffer saved by ``save_replay_buffer``, with its memory, which acting then uses too.
+
+        Refused, and the model left as it was, if the buffer's memory settings differ from the model's."""
+        previous = self.replay_buffer
         super().load_replay_buffer(path, truncate_last_traj)
-        restore_memory_of_loaded_buffer(self, path, EpisodicReplayBuffer)
+        try:
+            restore_memory_of_loaded_buffer(self, path, EpisodicReplayBuffer)
+            check_same_settings(path, retrieval_settings(self.replay_buffer.retrieval), self._memory_settings())
+        except ValueError:
+            self.replay_buffer = previous
+            raise
         self.retrieval = self.replay_buffer.retrieval
+
+    def _memory_settings(self) -> dict[str, Any]:
+        return {
+            "eta": float(self.eta), "n_neighbors": self.n_neighbors, "key_dim": self.key_dim,
+            "trajectory_length": self.trajectory_length,
+            "return_horizon": self.trajectory_length if self.return_horizon is None else self.return_horizon,
+            "neighbor_weighting": self.neighbor_weighting, "reward_key": self.reward_key,
+            "use_past_state": self.use_past_state, "buffer_size": max(self.buffer_size // self.n_envs, 1) * self.n_envs,
+            "n_envs": self.n_envs,
+        }  # fmt: skip
