@@ -162,3 +162,13 @@ def test_negative_eta_warns_and_tensorboard_runs_are_named_ersac(tmp_path):
     model = ERSAC("MlpPolicy", "Pendulum-v1", buffer_size=200, learning_starts=10, tensorboard_log=str(tmp_path), seed=0)
     model.learn(20)
     assert [p.name for p in tmp_path.iterdir()] == ["ERSAC_1"]
+
+
+def test_a_features_extractor_of_the_users_is_refused_in_one_sentence():
+    from stable_baselines3.common.torch_layers import FlattenExtractor
+
+    with pytest.raises(ValueError, match="must be a PastStateExtractor"):
+        ERSAC("MlpPolicy", "Pendulum-v1", buffer_size=100, policy_kwargs=dict(features_extractor_class=FlattenExtractor))
+    model = ERSAC("MlpPolicy", "Pendulum-v1", buffer_size=100, use_past_state=False,
+                  policy_kwargs=dict(features_extractor_class=FlattenExtractor))  # fmt: skip
+    assert isinstance(model.policy.actor.features_extractor, FlattenExtractor)

@@ -112,3 +112,11 @@ def test_load_refuses_to_override_memory_settings(trained):
         ERSAC.load(path, custom_objects={"key_dim": 4})
     with pytest.raises(ValueError, match="cannot override 'n_neighbors'"):
         ERSAC.load(path, n_neighbors=3)
+
+
+def test_loading_a_stock_sac_zip_gets_one_sentence(tmp_path):
+    from stable_baselines3 import SAC
+
+    SAC("MlpPolicy", "Pendulum-v1", buffer_size=100).save(tmp_path / "sac")
+    with pytest.raises(ValueError, match="not saved by ERSAC.save"):
+        ERSAC.load(tmp_path / "sac.zip")

@@ -235,6 +235,13 @@ class ERSAC(SAC):
         if not self.use_past_state:
             super()._setup_model()
             return
+        extractor = self.policy_kwargs.get("features_extractor_class", PastStateExtractor)
+        if not (isinstance(extractor, type) and issubclass(extractor, PastStateExtractor)):
+            raise ValueError(
+                f"ERSAC builds its policy on the expanded state, whose features extractor must be a PastStateExtractor; "
+                f"got features_extractor_class={extractor!r}. Leave it out (use past_features_dim and net_arch), pass "
+                "a subclass of PastStateExtractor, or set use_past_state=False to use any SAC extractor."
+            )
         layout = self.retrieval.layout
         self.policy_kwargs = {
             "features_extractor_class": PastStateExtractor,
@@ -343,16 +350,18 @@ class ERSAC(SAC):
         The memory's settings (``eta``, ``n_neighbors``, ``key_dim``, ...) and ``buffer_size`` cannot be
         overridden here, through ``custom_objects`` or keyword arguments: the saved memory has its own."""
         check_no_memory_override("ERSAC", MEMORY_SETTINGS, custom_objects, kwargs)
-        model = super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
+        # Read the memory first: a zip without one (a stock SAC model, say) gets this sentence, not a TypeError
         with open_path(path, "r", verbose=0, suffix="zip") as file:
-            file.seek(0)
             with zipfile.ZipFile(file) as archive:
                 if MEMORY_FILE not in archive.namelist():
                     raise ValueError(
-                        f"{path} has no {MEMORY_FILE}: it was not saved by ERSAC.save, so it cannot act with its memory."
+                        f"{path} has no {MEMORY_FILE}: it was not saved by ERSAC.save (a SAC model, say), so it "
+                        "cannot act with a memory. Load it with the class that saved it."
                     )
                 with archive.open(MEMORY_FILE) as member:
                     state = th.load(io.BytesIO(member.read()), map_location="cpu", weights_only=True)
+            file.seek(0)
+            model = super().load(file, env, device, custom_objects, print_system_info, force_reset, **kwargs)
         model._restore_memory(state)
         return model
 
