@@ -30,6 +30,9 @@ import torch as th
 _SHORTLIST_MARGIN = 8
 # Upper bound on the elements of one (queries x candidates) block.
 _BLOCK_ELEMENTS = 1 << 22
+# Up to this many (query x candidate x key coordinate) elements, every candidate's exact distance is
+# measured (an act query over the cells it reads); past it, the float64 shortlist is cheaper.
+_EXACT_ELEMENTS = 1 << 18
 # Relative slack on the triangle-inequality bounds: larger than float32 rounding of the distances.
 _BOUND_SLACK = 1e-5
 
@@ -84,7 +87,7 @@ def k_nearest(
     if n == 0 or batch == 0:
         return index, distance
     n_keep = min(k + _SHORTLIST_MARGIN, n)
-    if batch * n * keys.shape[1] <= _BLOCK_ELEMENTS:
+    if batch * n * keys.shape[1] <= _EXACT_ELEMENTS:
         # few enough to measure every candidate exactly: the shortlist is exact too
         score = exact_distance(keys, candidates.unsqueeze(0).expand(batch, n), queries)
         if exclusion is not None:
