@@ -106,13 +106,29 @@ def k_nearest(
         last, kth = shortlist_distance[:, -1], shortlist_distance[:, k - 1]
         crowded = th.nonzero(th.isfinite(last) & (last <= kth * (1 + _BOUND_SLACK) + 1e-30)).flatten()
         for row in crowded.tolist():
-            every = exact_distance(keys, candidates.unsqueeze(0), queries[row : row + 1])
-            if exclusion is not None:
-                every.masked_fill_(exclusion.rows(th.tensor([row], device=device)).mask(candidates), math.inf)
-            row_index, row_distance = sort_neighbors(candidates.unsqueeze(0), every)
-            index[row] = row_index[0, :k].masked_fill(th.isinf(row_distance[0, :k]), -1)
-            distance[row] = row_distance[0, :k]
+            row_exclusion = None if exclusion is None else exclusion.rows(th.tensor([row], device=device))
+            found, found_distance = _all_within(keys, queries[row], candidates, kth[row] * (1 + _BOUND_SLACK), row_exclusion)
+            row_index, row_distance = sort_neighbors(found.unsqueeze(0), found_distance.unsqueeze(0))
+            m = min(k, found.numel())
+            index[row, :m], distance[row, :m] = row_index[0, :m], row_distance[0, :m]
     return index, distance
+
+
+def _all_within(
+    keys: th.Tensor, query: th.Tensor, candidates: th.Tensor, limit: th.Tensor, exclusion: Exclusion | None
+) -> tuple[th.Tensor, th.Tensor]:
+    """Every eligible candidate within ``limit`` of ``query`` and its exact distance, a block at a time."""
+    found, found_distance = [], []
+    block = max(1, _BLOCK_ELEMENTS // keys.shape[1])
+    for start in range(0, candidates.numel(), block):
+        slots = candidates[start : start + block]
+        distance = exact_distance(keys, slots.unsqueeze(0), query.unsqueeze(0))[0]
+        if exclusion is not None:
+            distance.masked_fill_(exclusion.mask(slots)[0], math.inf)
+        near = distance <= limit
+        found.append(slots[near])
+        found_distance.append(distance[near])
+    return th.cat(found), th.cat(found_distance)
 
 
 def _float64_shortlist(
