@@ -433,3 +433,9 @@ def test_a_replay_buffer_saved_with_other_memory_settings_is_refused(tmp_path):
     b = EMAC("MlpPolicy", "Pendulum-v1", **{**SMALL, "n_neighbors": 3})
     with pytest.raises(ValueError, match="n_neighbors=2, but this model has n_neighbors=3"):
         b.load_replay_buffer(tmp_path / "rb.pkl")
+
+
+def test_loading_a_ddpg_zip_gets_one_sentence(tmp_path):
+    DDPG("MlpPolicy", "Pendulum-v1", buffer_size=100, policy_kwargs=dict(net_arch=[8])).save(tmp_path / "ddpg")
+    with pytest.raises(ValueError, match="was not saved by EMAC"):
+        EMAC.load(tmp_path / "ddpg.zip")

@@ -282,6 +282,28 @@ class EMAC(TD3):
             progress_bar=progress_bar,
         )
 
+    @classmethod
+    def load(  # type: ignore[override]
+        cls: type[SelfEMAC],
+        path: str | pathlib.Path | io.BufferedIOBase,
+        env: GymEnv | None = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        **kwargs,
+    ) -> SelfEMAC:
+        """SB3's ``load``; a zip saved by another algorithm (DDPG, say) gets one sentence, not a TypeError."""
+        try:
+            return super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
+        except TypeError as error:
+            if "unexpected keyword argument" not in str(error):
+                raise
+            raise ValueError(
+                f"{path} was not saved by EMAC (its replay buffer takes no EMAC setting: {error}). "
+                "Load it with the class that saved it."
+            ) from error
+
     def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
         """Load a buffer saved by ``save_replay_buffer``, with its memory; the next transitions start new episodes."""
         previous = self.replay_buffer
