@@ -61,9 +61,9 @@ def restore_memory_of_loaded_buffer(model: Any, path: Any, buffer_class: type[Me
         raise ValueError(f"{path} holds a {type(buffer).__name__}, {saved}.")
     memory = buffer.memory
     if memory.device != th.device(model.device):  # SB3 moved the buffer's device; move the memory too
-        memory = EpisodicMemory.from_state_dict(memory.state_dict(), model.device)
-        buffer.set_memory(memory)
-    memory.start_new_episodes()
+        buffer.set_memory(EpisodicMemory.from_state_dict(memory.state_dict(), model.device))  # starts new episodes
+    else:
+        memory.start_new_episodes()
 
 
 class EpisodicReplayBuffer(MemoryReplayBuffer):

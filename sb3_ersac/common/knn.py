@@ -223,7 +223,7 @@ class CellIndex:
         indexed = old_cell >= 0
         self.members[old_cell[indexed], self.position[slots[indexed]]] = -1  # a hole, filled at the next fit
         keys = self.keys[slots]
-        cell = self._nearest_centre(keys)
+        cell = _nearest_rows(keys, self.centres)
         to_centre = (keys - self.centres[cell]).norm(dim=1)
         self.to_centre[slots] = to_centre
         self.radius[cell] = th.maximum(self.radius[cell], to_centre)
@@ -278,9 +278,6 @@ class CellIndex:
         wider = th.full((self.members.shape[0], width), -1, dtype=th.long, device=self.members.device)
         wider[:, : self.members.shape[1]] = self.members
         self.members = wider
-
-    def _nearest_centre(self, keys: th.Tensor) -> th.Tensor:
-        return _nearest_rows(keys, self.centres)
 
     # ---------------------------------------------------------------- queries
     def _lower_bounds(self, queries: th.Tensor) -> th.Tensor:

@@ -386,18 +386,10 @@ class ERSAC(SAC):
         super().load_replay_buffer(path, truncate_last_traj)
         try:
             restore_memory_of_loaded_buffer(self, path, EpisodicReplayBuffer)
-            check_same_settings(path, retrieval_settings(self.replay_buffer.retrieval), self._memory_settings())
+            # the model's own settings are those of the retrieval it had before the load
+            check_same_settings(path, retrieval_settings(self.replay_buffer.retrieval), retrieval_settings(self.retrieval))
         except ValueError:
             self.replay_buffer = previous
             raise
         self.retrieval = self.replay_buffer.retrieval
 
-    def _memory_settings(self) -> dict[str, Any]:
-        return {
-            "eta": float(self.eta), "n_neighbors": self.n_neighbors, "key_dim": self.key_dim,
-            "trajectory_length": self.trajectory_length,
-            "return_horizon": self.trajectory_length if self.return_horizon is None else self.return_horizon,
-            "neighbor_weighting": self.neighbor_weighting, "reward_key": self.reward_key,
-            "use_past_state": self.use_past_state, "buffer_size": max(self.buffer_size // self.n_envs, 1) * self.n_envs,
-            "n_envs": self.n_envs,
-        }  # fmt: skip
