@@ -79,7 +79,7 @@ def time_parts(models: dict, batch_size: int, repeats: int = 100, rounds: int = 
             rows = np.random.default_rng(0).integers(0, buffer.size(), size=repeats)
 
             def store(i: int, buffer=buffer, rows=rows) -> None:
-                row = rows[i]
+                row = rows[i % repeats]
                 infos = [{"TimeLimit.truncated": bool(buffer.timeouts[row, 0])}]
                 buffer.add(
                     buffer.observations[row], buffer.next_observations[row], buffer.actions[row],
@@ -88,7 +88,9 @@ def time_parts(models: dict, batch_size: int, repeats: int = 100, rounds: int = 
 
             observations = buffer.observations[rows]
             timed(f"{name}_act_ms", lambda i, model=model, observations=observations: model.predict(observations[i]))
-            timed(f"{name}_store_ms", store)
+            # the memory takes writes in a block at a time: time several blocks, so the figure is the mean cost
+            memory = getattr(buffer, "memory", None)
+            timed(f"{name}_store_ms", store, max(repeats, 4 * getattr(memory, "upkeep_block", 1)))
             timed(f"{name}_sample_ms", lambda i, buffer=buffer: buffer.sample(batch_size))
             timed(f"{name}_train_step_ms", lambda i, model=model: model.train(gradient_steps=1, batch_size=batch_size))
     parts = {name: float(np.median(values)) for name, values in times.items()}
@@ -177,7 +179,8 @@ def time_memory(memory: EpisodicMemory, data: dict[str, np.ndarray], rng: np.ran
     timings = {}
     for name, operation in operations.items():
         operation()
-        repeats = 5 if name.startswith("brute") else 200
+        # a write's list upkeep comes a block at a time: time several blocks, so the figure is the mean cost
+        repeats = 5 if name.startswith("brute") else 4 * memory.upkeep_block if name.startswith("write") else 200
         start = time.perf_counter()
         for _ in range(repeats):
             operation()

@@ -86,11 +86,15 @@ def test_cell_search_equals_brute_force_with_exclusions(data):
         assert found[0][b].tolist() == float64_knn(keys.numpy(), keys[slots[b]].numpy(), 3, eligible)
 
 
+@pytest.mark.parametrize("upkeep_block", [1, 16, 256])
 @pytest.mark.parametrize("n_columns", [1, 3])
 @pytest.mark.parametrize("key", ["state", "state_action"])
-def test_lists_kept_through_the_index_equal_brute_force_through_overwrites(n_columns, key):
+def test_lists_kept_through_the_index_equal_brute_force_through_overwrites(n_columns, key, upkeep_block):
+    """Also between catch-ups, where the lists miss the pending writes and name overwritten slots."""
     rng = np.random.default_rng(2)
-    cached = EpisodicMemory(120, n_columns, 4, 2, 3, seed=1, n_neighbors=2, cached_keys=(key,), index_kwargs=SMALL_CELLS)
+    cached = EpisodicMemory(
+        120, n_columns, 4, 2, 3, seed=1, n_neighbors=2, cached_keys=(key,), index_kwargs=SMALL_CELLS, upkeep_block=upkeep_block
+    )
     brute = EpisodicMemory(120, n_columns, 4, 2, 3, seed=1)
     for n_writes in (30, 120, 400):  # no cells yet, cells, cells refitted after the ring wrapped
         state = rng.bit_generator.state

@@ -249,10 +249,13 @@ def test_unknown_weighting_is_refused():
         neighbor_weights(th.zeros(1, 2), th.ones(1, 2, dtype=th.bool), "gaussian")
 
 
+@pytest.mark.parametrize("upkeep_block", [1, 5, 256])
 @pytest.mark.parametrize("key", ["state", "state_action"])
-def test_neighbor_cache_equals_brute_force_through_ring_overwrites(key):
+def test_neighbor_cache_equals_brute_force_through_ring_overwrites(key, upkeep_block):
     rng = np.random.default_rng(5)
-    cached = EpisodicMemory(60, 3, obs_dim=4, action_dim=2, key_dim=3, seed=2, n_neighbors=3, cached_keys=(key,))
+    cached = EpisodicMemory(
+        60, 3, obs_dim=4, action_dim=2, key_dim=3, seed=2, n_neighbors=3, cached_keys=(key,), upkeep_block=upkeep_block
+    )
     brute = EpisodicMemory(60, 3, obs_dim=4, action_dim=2, key_dim=3, seed=2)
     for n_writes in (40, 100, 250):  # before, at and well past the first wrap
         state = rng.bit_generator.state

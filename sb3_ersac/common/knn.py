@@ -55,6 +55,12 @@ class Exclusion:
         later = self.slot_step[candidates].unsqueeze(0) >= self.from_step.unsqueeze(1)
         return own & later
 
+    def mask_each(self, candidates: th.Tensor) -> th.Tensor:
+        """Like :meth:`mask`, for candidates of one row per query, ``(B, M)``."""
+        own = self.slot_episode[candidates] == self.episode.unsqueeze(1)
+        later = self.slot_step[candidates] >= self.from_step.unsqueeze(1)
+        return own & later
+
     def rows(self, rows: th.Tensor) -> Exclusion:
         return Exclusion(self.slot_episode, self.slot_step, self.episode[rows], self.from_step[rows])
 
@@ -199,6 +205,8 @@ class CellIndex:
         # holds a point farther than this from the centre
         self.reach = th.zeros(0, device=device)
         self.position = th.full((n_total,), -1, dtype=th.long, device=device)
+        # which slots' keys are indexed: a slot rewritten since the last update is not (its key changed)
+        self.indexed = th.zeros(n_total, dtype=th.bool, device=device)
         self.writes_since_fit = 0
         self.keys_at_fit = 0
         self.fits = 0  # how many times the cells were fitted (callers keep per-cell tables in step)
@@ -209,8 +217,10 @@ class CellIndex:
 
     # ---------------------------------------------------------------- upkeep
     def update(self, slots: th.Tensor, n_keys: int) -> None:
-        """The keys of ``slots`` were just written; keys ``[0, n_keys)`` now hold data."""
+        """The keys of ``slots`` were written (and :meth:`remove` d if they held older keys); keys
+        ``[0, n_keys)`` now hold data. Each slot goes into its nearest cell, all in one pass."""
         self.n_keys = n_keys
+        self.indexed[slots] = True
         if not self.active:
             if n_keys >= self.min_keys:
                 self.fit()
@@ -219,22 +229,34 @@ class CellIndex:
         if self.writes_since_fit >= self.keys_at_fit:  # the fitted keys are outgrown or replaced
             self.fit()
             return
-        old_cell = self.cell_of[slots]
-        indexed = old_cell >= 0
-        self.members[old_cell[indexed], self.position[slots[indexed]]] = -1  # a hole, filled at the next fit
         keys = self.keys[slots]
         cell = _nearest_rows(keys, self.centres)
         to_centre = (keys - self.centres[cell]).norm(dim=1)
         self.to_centre[slots] = to_centre
-        self.radius[cell] = th.maximum(self.radius[cell], to_centre)
+        self.radius.scatter_reduce_(0, cell, to_centre, reduce="amax")
+        # each slot takes the next free place of its cell, in the order given
+        order = th.argsort(cell, stable=True)
+        added = th.bincount(cell, minlength=self.count.numel())
+        first = th.cumsum(added, 0) - added
+        rank = th.empty_like(cell)
+        rank[order] = th.arange(cell.numel(), device=cell.device) - first[cell[order]]
+        position = self.count[cell] + rank
+        if int(position.max()) >= self.members.shape[1]:
+            self._widen(int(position.max()) + 1)
+        self.members[cell, position] = slots
+        self.cell_of[slots], self.position[slots] = cell, position
+        self.count += added
         self.raise_reach(slots)
-        for slot, c in zip(slots.tolist(), cell.tolist()):
-            position = int(self.count[c])
-            if position == self.members.shape[1]:
-                self._widen()
-            self.members[c, position] = slot
-            self.cell_of[slot], self.position[slot] = c, position
-            self.count[c] += 1
+
+    def remove(self, slots: th.Tensor) -> th.Tensor:
+        """``slots`` are about to get new keys: they leave their cells (a hole, filled at the next fit)
+        until :meth:`update` puts them back. Returns which of them were indexed."""
+        was_indexed = self.indexed[slots]
+        placed = slots[self.cell_of[slots] >= 0]
+        self.members[self.cell_of[placed], self.position[placed]] = -1
+        self.cell_of[placed] = -1
+        self.indexed[slots] = False
+        return was_indexed
 
     def fit(self) -> None:
         """Refit the centres to the stored keys (a few k-means steps on a sample) and reassign every key."""
@@ -262,6 +284,7 @@ class CellIndex:
         self.members[cell, position] = th.arange(n, device=device)
         self.count = count
         self.cell_of[:n], self.position[:n] = cell, position
+        self.indexed[:n] = True
         self.to_centre[:n] = (keys - centres[cell]).norm(dim=1)
         self.radius = th.zeros(n_cells, device=device).scatter_reduce_(0, cell, self.to_centre[:n], reduce="amax")
         self.recompute_reach()
@@ -273,8 +296,8 @@ class CellIndex:
         self.centres = None
         self.cell_of.fill_(-1)
 
-    def _widen(self) -> None:
-        width = self.members.shape[1] + max(16, self.members.shape[1] // 2)
+    def _widen(self, needed: int) -> None:
+        width = max(needed, self.members.shape[1] + max(16, self.members.shape[1] // 2))
         wider = th.full((self.members.shape[0], width), -1, dtype=th.long, device=self.members.device)
         wider[:, : self.members.shape[1]] = self.members
         self.members = wider
@@ -286,34 +309,74 @@ class CellIndex:
         lower = gap * (1 - _BOUND_SLACK) - _BOUND_SLACK * self.radius - 1e-6
         return lower.masked_fill(self.count == 0, math.inf)
 
-    def _members_of(self, cells: th.Tensor) -> th.Tensor:
-        slots = self.members[cells].flatten()
-        return slots[slots >= 0]
+    def _indexed_slots(self) -> th.Tensor:
+        return th.nonzero(self.indexed[: self.n_keys]).flatten()
+
+    def _members_of(self, cells: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """The members of ``cells``, flat, and for each the position in ``cells`` of its cell (only the
+        used part of each cell's row is read, not the padding)."""
+        lengths = self.count[cells]
+        owner = th.repeat_interleave(th.arange(cells.numel(), device=cells.device), lengths)
+        offset = th.arange(owner.numel(), device=cells.device) - (th.cumsum(lengths, 0) - lengths)[owner]
+        slots = self.members[cells[owner], offset]
+        held = slots >= 0
+        return slots[held], owner[held]
 
     def search(self, queries: th.Tensor, k: int, exclusion: Exclusion | None = None) -> tuple[th.Tensor, th.Tensor]:
         """Exact :func:`k_nearest` over every indexed key, reading only the cells that could matter.
 
-        The queries of one call share their candidates: pass queries that lie close together (one
-        act-time batch, one cell's keys), or few.
+        Each query first reads its ``probe`` nearest cells (by lower bound); queries that lie close
+        together share those candidates in one matrix pass, spread ones read their own. A query is
+        settled once no unread cell's lower bound is below its K-th distance; the others read every
+        cell that might hold a nearer key, together.
         """
-        every = th.arange(self.n_keys, device=self.keys.device)
         if not self.active:
-            return k_nearest(self.keys, queries, every, k, exclusion)
+            return k_nearest(self.keys, queries, self._indexed_slots(), k, exclusion)
         lower = self._lower_bounds(queries)
         n_cells = lower.shape[1]
         probed = th.topk(lower, min(self.probe, n_cells), dim=1, largest=False).indices
         cells = th.unique(probed)
-        index, distance = k_nearest(self.keys, queries, self._members_of(cells), k, exclusion)
-        # a query is settled once no unread cell's bound is below its K-th distance
-        unread = th.ones(n_cells, dtype=th.bool, device=lower.device)
-        unread[cells] = False
-        unsettled = ((lower <= distance[:, k - 1 : k]) & unread).any(1)
+        if cells.numel() <= 4 * probed.shape[1]:
+            index, distance = k_nearest(self.keys, queries, self._members_of(cells)[0], k, exclusion)
+            unread = th.ones(n_cells, dtype=th.bool, device=lower.device)
+            unread[cells] = False
+            unsettled = ((lower <= distance[:, k - 1 : k]) & unread).any(1)
+        else:
+            index, distance, crowded = self._search_each(queries, probed, k, exclusion)
+            unread_lower = lower.scatter(1, probed, math.inf)
+            unsettled = (unread_lower <= distance[:, k - 1 : k]).any(1) | crowded
         rows = th.nonzero(unsettled).flatten()
         if rows.numel():  # read every cell that might hold a nearer key for one of them, all together
             needed = th.nonzero((lower[rows] <= distance[rows, k - 1 : k]).any(0)).flatten()
             row_exclusion = None if exclusion is None else exclusion.rows(rows)
-            index[rows], distance[rows] = k_nearest(self.keys, queries[rows], self._members_of(needed), k, row_exclusion)
+            index[rows], distance[rows] = k_nearest(
+                self.keys, queries[rows], self._members_of(needed)[0], k, row_exclusion
+            )
         return index, distance
+
+    def _search_each(
+        self, queries: th.Tensor, probed: th.Tensor, k: int, exclusion: Exclusion | None
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        """The K nearest of each query among the members of its own ``probed`` cells, by exact distance,
+        and which rows are *crowded* (their last kept candidate ties the K-th: decided elsewhere)."""
+        batch = queries.shape[0]
+        candidates = self.members[probed].reshape(batch, -1)
+        ineligible = candidates < 0
+        candidates = candidates.clamp_min(0)
+        if exclusion is not None:
+            ineligible |= exclusion.mask_each(candidates)
+        distance = exact_distance(self.keys, candidates, queries).masked_fill_(ineligible, math.inf)
+        n_keep = min(k + _SHORTLIST_MARGIN, distance.shape[1])
+        top = th.topk(distance, n_keep, dim=1, largest=False)
+        shortlist = th.gather(candidates, 1, top.indices).masked_fill_(th.isinf(top.values), -1)
+        shortlist, shortlist_distance = sort_neighbors(shortlist, top.values)
+        index = th.full((batch, k), -1, dtype=th.long, device=queries.device)
+        found = th.full((batch, k), math.inf, device=queries.device)
+        m = min(k, n_keep)
+        index[:, :m], found[:, :m] = shortlist[:, :m], shortlist_distance[:, :m]
+        last, kth = shortlist_distance[:, -1], found[:, k - 1]
+        crowded = th.isfinite(last) & (last <= kth * (1 + _BOUND_SLACK) + 1e-30) & (n_keep < distance.shape[1])
+        return index, found, crowded
 
     def recompute_reach(self) -> None:
         """Every cell's reach from its members' current ball radii (after radii shrank or were all reset)."""
@@ -329,26 +392,35 @@ class CellIndex:
         extent = self.to_centre[slots][placed] + self.ball_radius[slots][placed]
         self.reach.scatter_reduce_(0, cells[placed], extent, reduce="amax")
 
-    def within(self, query: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        """Slots ``j`` whose ball holds the query, ``|query - k_j| <= ball_radius[j]``, and those distances.
+    def within(self, queries: th.Tensor) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        """Every pair ``(b, j)`` with ``|queries[b] - k_j| <= ball_radius[j]``: ``(b, j, distance)``, flat.
 
-        A cell is read only if the query is within its reach of its centre, and a member's key only if
-        ``| |q - c| - |k - c| | <= ball_radius`` (a lower bound on ``|q - k|``). Without cells, every key is read.
+        A cell is read for a query only if the query is within the cell's reach of its centre, and a
+        member's key only if ``| |q - c| - |k - c| | <= ball_radius`` (a lower bound on ``|q - k|``).
+        Without cells, every indexed key is read.
         """
         radius = self.ball_radius
+        device = self.keys.device
+        found: list[tuple[th.Tensor, th.Tensor]] = []
         if self.active:
-            to_cells = th.cdist(query.unsqueeze(0), self.centres, compute_mode="donot_use_mm_for_euclid_dist")[0]
-            cells = th.nonzero(to_cells * (1 - _BOUND_SLACK) - 1e-6 <= self.reach * (1 + _BOUND_SLACK)).flatten()
-            slots = self.members[cells]
-            held = slots >= 0
-            slots = slots.clamp_min(0)
-            gap = (to_cells[cells].unsqueeze(1) - self.to_centre[slots]).abs() * (1 - _BOUND_SLACK) - 1e-6
-            slots = slots[held & (gap <= radius[slots])]
+            for start in range(0, queries.shape[0], 64):  # bounds the (query, member) pairs
+                block = queries[start : start + 64]
+                to_cells = th.cdist(block, self.centres, compute_mode="donot_use_mm_for_euclid_dist")
+                near = to_cells * (1 - _BOUND_SLACK) - 1e-6 <= self.reach * (1 + _BOUND_SLACK)
+                rows, cells = th.nonzero(near, as_tuple=True)
+                slots, pair = self._members_of(cells)
+                gap = (to_cells[rows, cells][pair] - self.to_centre[slots]).abs() * (1 - _BOUND_SLACK) - 1e-6
+                keep = gap <= radius[slots]
+                found.append((rows[pair][keep] + start, slots[keep]))
         else:
-            slots = th.arange(self.n_keys, device=self.keys.device)
-        distance = exact_distance(self.keys, slots.unsqueeze(0), query.unsqueeze(0))[0]
+            slots = self._indexed_slots()
+            rows = th.arange(queries.shape[0], device=device).repeat_interleave(slots.numel())
+            found.append((rows, slots.repeat(queries.shape[0])))
+        rows = th.cat([pair[0] for pair in found])
+        slots = th.cat([pair[1] for pair in found])
+        distance = exact_distance(self.keys, slots.unsqueeze(1), queries[rows])[:, 0]
         inside = distance <= radius[slots]
-        return slots[inside], distance[inside]
+        return rows[inside], slots[inside], distance[inside]
 
 
 def _nearest_rows(points: th.Tensor, centres: th.Tensor) -> th.Tensor:

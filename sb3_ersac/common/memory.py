@@ -71,6 +71,9 @@ class EpisodicMemory:
         so sampling reads them instead of searching, and whose searches go through a
         :class:`~sb3_ersac.common.knn.CellIndex` (``()``: always search by brute force)
     :param index_kwargs: options of the cell indexes (``cell_size``, ``min_keys``, ``probe``)
+    :param upkeep_block: the lists and indexes take in new writes this many slots at a time, in
+        batched passes; until then the pending slots are searched exactly, by brute force, wherever
+        retrieval needs them (1: after every write)
     """
 
     def __init__(
@@ -86,6 +89,7 @@ class EpisodicMemory:
         n_neighbors: int = 2,
         cached_keys: tuple[KeyName, ...] = (),
         index_kwargs: dict | None = None,
+        upkeep_block: int = 256,
     ) -> None:
         self.capacity = capacity
         self.n_columns = n_columns
@@ -131,6 +135,13 @@ class EpisodicMemory:
             for key in self.cached_keys
         }
         self._cache_deferred = False
+        # Written slots that the lists and indexes have not taken in yet, and those of them that held
+        # an older key (lists may still name them); stale marks both.
+        self.upkeep_block = int(upkeep_block)
+        self._pending = th.zeros(0, dtype=th.long, device=self.device)
+        self._overwritten = th.zeros(0, dtype=th.long, device=self.device)
+        self._stale = th.zeros(n_slots if self.cached_keys else 0, dtype=th.bool, device=self.device)
+        self._writes_held_back = 0
 
         self.open_episode = th.arange(n_columns, dtype=th.long)  # per column, on the CPU
         self.open_step = th.zeros(n_columns, dtype=th.long)
@@ -166,16 +177,13 @@ class EpisodicMemory:
         self.step[row, columns] = self.open_step[columns].to(self.device)
         self.episode_return[row, columns] = float("nan")
         written = th.arange(row * self.n_columns, row * self.n_columns + observations.shape[0], device=self.device)
-        overwrote = row < self.n_rows_written
-        # The lists that hold an overwritten slot are found from its old key, so keep it until the cache is updated.
-        old_keys = None
-        if overwrote and not self._cache_deferred:
-            old_keys = {key: self._key_table(key)[written].clone() for key in self.cached_keys}
+        if self.cached_keys and not self._cache_deferred:
+            self._hold_back(written)
         self.state_keys[row, columns] = self.state_key(observations)
         self.state_action_keys[row, columns] = self.state_action_key(observations, actions)
         self.n_rows_written = max(self.n_rows_written, row + 1)
-        if not self._cache_deferred:
-            self._update_neighbor_cache(written, old_keys)
+        if self._writes_held_back >= self.upkeep_block:
+            self.catch_up()
 
         self.open_step[columns] += 1
         for column in th.nonzero(episode_ends.cpu(), as_tuple=False).flatten().tolist():
@@ -233,14 +241,17 @@ class EpisodicMemory:
         A slot of episode ``exclude_episode[b]`` at step ``>= exclude_from_step[b]`` is not a
         candidate for query ``b`` (the query's own slot and its episode's future). Exclusions
         are applied before the K nearest are chosen; ties go to the lower slot index. Searched
-        through the key's index where it has one, else by brute force over every stored key
-        (the reference the index is tested against).
+        through the key's index where it has one (and over the writes it has not taken in yet), else
+        by brute force over every stored key (the reference the index is tested against).
         """
         exclusion = None
         if exclude_episode is not None:
             exclusion = Exclusion(self.episode.view(-1), self.step.view(-1), exclude_episode, exclude_from_step)
         if key in self.indexes:
             index, distance = self.indexes[key].search(queries, k, exclusion)
+            if self._pending.numel():
+                pending = k_nearest(self._key_table(key), queries, self._pending, k, exclusion)
+                index, distance = _first_k(th.cat([index, pending[0]], 1), th.cat([distance, pending[1]], 1), k)
         else:
             every = th.arange(self.n_slots, device=self.device)
             index, distance = k_nearest(self._key_table(key), queries, every, k, exclusion)
@@ -250,13 +261,32 @@ class EpisodicMemory:
     def slot_neighbors(self, slots: th.Tensor, key: KeyName) -> Neighbors:
         """The K nearest of stored slots (flat indices), excluding each slot and its episode's
         later slots: read from the cache where the key is cached, else searched."""
-        if key in self.cached_keys:
-            # Lists are kept sorted, with the exact distances that a search would compute.
-            index = self.cache_index[key][slots, : self.n_neighbors]
-            distance = self.cache_distance[key][slots, : self.n_neighbors]
-            return Neighbors(index=index.clamp_min(0), distance=distance, valid=index >= 0)
+        k = self.n_neighbors
+        if key not in self.cached_keys:
+            episode, step = self.slot_meta(slots)
+            return self.nearest(self._key_table(key)[slots], key, k, episode, step)
+        # Lists are kept sorted, with the exact distances that a search would compute.
+        index, distance = self.cache_index[key][slots], self.cache_distance[key][slots]
+        if not self._pending.numel():
+            return Neighbors(index=index[:, :k].clamp_min(0), distance=distance[:, :k], valid=index[:, :k] >= 0)
+        # The lists know the memory as of the last catch-up: drop the slots rewritten since, add the
+        # pending writes' exact distances, keep the K nearest.
         episode, step = self.slot_meta(slots)
-        return self.nearest(self._key_table(key)[slots], key, self.n_neighbors, episode, step)
+        gone = (index >= 0) & self._stale[index.clamp_min(0)]
+        index, distance = index.masked_fill(gone, -1), distance.masked_fill(gone, math.inf)
+        left = (index >= 0).sum(1)
+        exclusion = Exclusion(self.episode.view(-1), self.step.view(-1), episode, step)
+        queries = self._key_table(key)[slots]
+        pending = k_nearest(self._key_table(key), queries, self._pending, k, exclusion)
+        index, distance = _first_k(th.cat([index, pending[0]], 1), th.cat([distance, pending[1]], 1), k)
+        # A slot written since has no list yet; a list left with fewer than K (and not every eligible
+        # slot) may miss one: search those afresh.
+        again = th.nonzero(self._stale[slots] | ((left < k) & th.isfinite(self.cache_bound[key][slots]))).flatten()
+        if again.numel():
+            found = self.nearest(queries[again], key, k, episode[again], step[again])
+            index[again] = found.index.masked_fill(~found.valid, -1)
+            distance[again] = found.distance
+        return Neighbors(index=index.clamp_min(0), distance=distance, valid=index >= 0)
 
     def successor_neighbors(
         self, slots: th.Tensor, next_observations: th.Tensor, needed: th.Tensor | None = None
@@ -287,31 +317,47 @@ class EpisodicMemory:
             neighbors.valid[missing] = searched.valid
         return neighbors
 
-    def _update_neighbor_cache(self, new: th.Tensor, old_keys: dict[KeyName, th.Tensor] | None) -> None:
-        """Keep every cached list exact after writing the slots ``new`` (old keys ``old_keys`` if overwritten).
+    # ------------------------------------------------------- upkeep of the lists
+    def _hold_back(self, written: th.Tensor) -> None:
+        """``written`` are about to get new keys: they leave the indexes and wait for :meth:`catch_up`."""
+        self._writes_held_back += written.numel()
+        fresh = written[~self._stale[written]]
+        if not fresh.numel():
+            return
+        was_indexed = th.zeros_like(fresh, dtype=th.bool)
+        for key in self.cached_keys:
+            was_indexed = self.indexes[key].remove(fresh)
+        self._stale[fresh] = True
+        self._pending = th.cat([self._pending, fresh])
+        self._overwritten = th.cat([self._overwritten, fresh[was_indexed]])
 
-        Overwritten slots leave the lists that held them (a list left with fewer than K is searched
-        again); the index then moves the slots to their new cells. Each new slot gets its own list
-        (it has no later slot yet, so only itself is excluded) and enters the lists whose bound it
-        beats, except those of its own episode's earlier slots (it is their future). Both list
-        searches go through the key's index, so a write reads a few cells, not the whole memory.
+    def catch_up(self) -> None:
+        """Take every pending write into the lists and indexes, in batched passes (done on its own every
+        ``upkeep_block`` writes; retrieval is exact either way).
+
+        Each key's index takes the new slots in first. Overwritten slots leave the lists that named them
+        (a list left with fewer than K is searched again). Each new slot gets its own list (its episode
+        from its own step on excluded), and enters the lists whose bound it beats, except those of its
+        own episode's earlier slots (it is their future). Both searches read a few cells per slot.
         """
+        new, overwritten = self._pending, self._overwritten
+        self._writes_held_back = 0
+        if not new.numel():
+            return
+        self._pending, self._overwritten = new[:0], overwritten[:0]
+        gone = th.zeros_like(self._stale)
+        gone[overwritten] = True
+        self._stale[new] = False
         episode, step = self.slot_meta(new)
         for key in self.cached_keys:
-            index = self.indexes[key]
-            index.update(new, self.n_slots)
-            if old_keys is not None:
-                for j in range(new.numel()):
-                    self._drop_from_lists(key, new[j], old_keys[key][j])
-            keys = self._key_table(key)
-            self._search_lists(key, new, episode, step)
-            for j in range(new.numel()):
-                rows, distance = index.within(keys[new[j]])
-                # strictly nearer than the bound; not its own episode's earlier slots, nor this write's slots
-                keep = (distance < self.cache_bound[key][rows]) & (self.episode.view(-1)[rows] != episode[j])
-                keep &= (rows.unsqueeze(1) != new).all(1)
-                if bool(keep.any()):
-                    self._insert(key, rows[keep], new[j], distance[keep])
+            # no ball until the slot's own list is searched, so no cell's reach grows from an old bound
+            self.cache_bound[key][new] = 0.0
+            self.cache_index[key][new] = -1
+            self.indexes[key].update(new, self.n_slots)
+            if overwritten.numel():
+                self._drop_from_lists(key, gone)
+            self._search_lists_by_cell(key, new)
+            self._enter_lists(key, new, episode)
 
     def _search_lists(self, key: KeyName, slots: th.Tensor, episode: th.Tensor, step: th.Tensor) -> None:
         """Search the lists of ``slots`` afresh (their episode from their own step on excluded)."""
@@ -323,10 +369,24 @@ class EpisodicMemory:
         self.cache_bound[key][slots] = found.distance[:, length]
         self.indexes[key].raise_reach(slots)
 
+    def _search_lists_by_cell(self, key: KeyName, slots: th.Tensor) -> None:
+        """:meth:`_search_lists` for slots spread over the memory: those of one cell are searched together
+        (they share their candidates); without cells, all at once."""
+        index = self.indexes[key]
+        if not index.active:
+            self._search_lists(key, slots, *self.slot_meta(slots))
+            return
+        cells = index.cell_of[slots]
+        order = th.argsort(cells, stable=True)
+        slots, cells = slots[order], cells[order]
+        for group in th.split(slots, th.unique_consecutive(cells, return_counts=True)[1].tolist()):
+            self._search_lists(key, group, *self.slot_meta(group))
+
     @contextmanager
     def deferred_cache_updates(self) -> Iterator[None]:
         """Write many transitions without maintaining the cache, then rebuild it in one pass of
         batched searches (for pre-filling a large memory: far cheaper than one update per write)."""
+        self.catch_up()
         self._cache_deferred = True
         try:
             yield
@@ -336,9 +396,13 @@ class EpisodicMemory:
 
     def rebuild_neighbor_cache(self) -> None:
         """Refit every index and search every cached list afresh, one cell's slots at a time."""
+        self._stale.fill_(False)
+        self._pending, self._overwritten = self._pending[:0], self._overwritten[:0]
+        self._writes_held_back = 0
         for key in self.cached_keys:
             index = self.indexes[key]
             index.n_keys = self.n_slots
+            index.indexed[: self.n_slots] = True
             # the build searches one cell's slots at a time, also where later writes go without cells
             if self.n_slots >= min(index.min_keys, _BULK_MIN_KEYS):
                 index.fit()
@@ -356,39 +420,51 @@ class EpisodicMemory:
             else:
                 index.recompute_reach()
 
-    def _drop_from_lists(self, key: KeyName, slot: th.Tensor, old_key: th.Tensor) -> None:
-        """Remove the overwritten ``slot`` (whose key was ``old_key``) from every list; search again
-        where fewer than K remain. A list holds only entries within its bound, so the lists that can
-        hold the slot are those whose bound the old key is within."""
+    def _drop_from_lists(self, key: KeyName, gone: th.Tensor) -> None:
+        """Remove the overwritten slots (``gone``: a mask over all slots) from every list; search again
+        where fewer than K remain."""
         index, distance, bound = self.cache_index[key], self.cache_distance[key], self.cache_bound[key]
-        rows, _ = self.indexes[key].within(old_key)
-        held = index[rows] == slot  # (rows, length)
-        hit = held.any(1)
-        rows, held = rows[hit], held[hit]
+        table = index[: self.n_slots]
+        held = gone[table.clamp_min(0)] & (table >= 0)  # one gather over the lists: cheaper than any search
+        rows = th.nonzero(held.any(1)).flatten()
         if rows.numel() == 0:
             return
+        held = held[rows]
         # Stable sort on "dropped" moves the kept entries forward in their order.
         order = th.sort(held.to(th.uint8), dim=1, stable=True).indices
         index[rows] = th.gather(index[rows].masked_fill(held, -1), 1, order)
         distance[rows] = th.gather(distance[rows].masked_fill(held, math.inf), 1, order)
         short = rows[(index[rows, : self.n_neighbors] < 0).any(1) & th.isfinite(bound[rows])]
         if short.numel():
-            self._search_lists(key, short, *self.slot_meta(short))
+            self._search_lists_by_cell(key, short)
 
-    def _insert(self, key: KeyName, rows: th.Tensor, slot: th.Tensor, slot_distance: th.Tensor) -> None:
-        """Put ``slot`` into the lists of ``rows`` (it beats their bound)."""
+    def _enter_lists(self, key: KeyName, new: th.Tensor, episode: th.Tensor) -> None:
+        """Put each new slot into the lists whose bound it beats (strictly nearer), but not into its
+        own episode's earlier slots' lists, nor into the new slots' lists (searched with it)."""
         index, distance, bound = self.cache_index[key], self.cache_distance[key], self.cache_bound[key]
-        # A list searched again after an overwrite may hold the new slot already.
-        fresh = ~(index[rows] == slot).any(1)
-        rows, slot_distance = rows[fresh], slot_distance[fresh]
-        merged_index, merged_distance = sort_neighbors(
-            th.cat([index[rows], slot.expand(rows.numel(), 1)], dim=1),
-            th.cat([distance[rows], slot_distance.unsqueeze(1)], dim=1),
-        )
-        index[rows] = merged_index[:, :-1]
-        distance[rows] = merged_distance[:, :-1]
-        # The entry that fell off the end (inf if the list had room) is the new bound.
-        bound[rows] = th.minimum(bound[rows], merged_distance[:, -1])
+        which, rows, slot_distance = self.indexes[key].within(self._key_table(key)[new])
+        slot = new[which]
+        keep = (slot_distance < bound[rows]) & (self.episode.view(-1)[rows] != episode[which]) & ~th.isin(rows, new)
+        # a list searched again after an overwrite may hold the new slot already
+        keep &= ~(index[rows] == slot.unsqueeze(1)).any(1)
+        rows, slot, slot_distance = rows[keep], slot[keep], slot_distance[keep]
+        if not rows.numel():
+            return
+        # one merge per list: its entries and every new slot that enters it, sorted, cut to length
+        lists, at, count = th.unique(rows, return_inverse=True, return_counts=True)
+        order = th.argsort(at, stable=True)
+        first = th.cumsum(count, 0) - count
+        rank = th.empty_like(at)
+        rank[order] = th.arange(at.numel(), device=at.device) - first[at[order]]
+        length = index.shape[1]
+        merged_index = th.full((lists.numel(), length + int(count.max())), -1, dtype=th.long, device=self.device)
+        merged_distance = th.full(merged_index.shape, math.inf, device=self.device)
+        merged_index[:, :length], merged_distance[:, :length] = index[lists], distance[lists]
+        merged_index[at, length + rank], merged_distance[at, length + rank] = slot, slot_distance
+        merged_index, merged_distance = sort_neighbors(merged_index, merged_distance)
+        index[lists], distance[lists] = merged_index[:, :length], merged_distance[:, :length]
+        # the first entry past the end (inf if the list had room) is the new bound
+        bound[lists] = th.minimum(bound[lists], merged_distance[:, length])
 
     def trajectories(
         self,
@@ -439,7 +515,8 @@ class EpisodicMemory:
 
     # ---------------------------------------------------------------- save/load
     def state_dict(self) -> dict[str, th.Tensor | int | float]:
-        """The written rows and everything retrieval needs, on the CPU."""
+        """The written rows and everything retrieval needs, on the CPU (pending writes taken in first)."""
+        self.catch_up()
         rows = self.n_rows_written
         tensors = {
             name: getattr(self, name)[:rows].cpu()
@@ -516,11 +593,18 @@ class EpisodicMemory:
             memory.cache_bound[key][: memory.n_slots] = state[f"cache_bound_{key}"].to(memory.device)
             index = memory.indexes[key]
             index.n_keys = memory.n_slots
+            index.indexed[: memory.n_slots] = True
             if index.n_keys >= index.min_keys:
                 index.fit()
         memory.next_episode_id = int(state["next_episode_id"])
         memory.start_new_episodes()
         return memory
+
+
+def _first_k(index: th.Tensor, distance: th.Tensor, k: int) -> tuple[th.Tensor, th.Tensor]:
+    """The ``k`` nearest of candidate lists that hold each slot at most once (-1 / inf: none)."""
+    index, distance = sort_neighbors(index, distance)
+    return index[:, :k], distance[:, :k]
 
 
 def neighbor_weights(
