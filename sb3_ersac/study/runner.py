@@ -253,7 +253,7 @@ def _code_version() -> dict[str, str | bool | None]:
         return done.stdout.strip() if done.returncode == 0 else None
 
     commit = git("rev-parse", "HEAD")
-    changes = git("status", "--porcelain", "--", "sb3_ersac", "hyperparams") if commit else None
+    changes = git("status", "--porcelain", "--", "sb3_ersac") if commit else None
     return {"root": str(CODE_ROOT), "commit": commit, "modified": bool(changes) if changes is not None else None}
 
 

@@ -54,16 +54,12 @@ _PATCHED = "_sb3_ersac_patched"
 
 
 def hyperparams_dir() -> Path:
-    """Folder of the packaged YAML configs (``ersac.yml``, ``sac.yml``, ``td3.yml``, ``ddpg.yml``, ...).
-
-    Inside an installed wheel: ``sb3_ersac/hyperparams/``. In a source checkout (editable install):
-    the repository's top-level ``hyperparams/``, the single source of both.
-    """
-    package = Path(__file__).resolve().parent.parent
-    for candidate in (package / "hyperparams", package.parent / "hyperparams"):
-        if (candidate / "ersac.yml").is_file():
-            return candidate
-    raise FileNotFoundError(f"sb3-ersac's hyperparams folder is missing (looked in {package} and {package.parent}).")
+    """Folder of the packaged YAML configs (``ersac.yml``, ``sac.yml``, ``td3.yml``, ``ddpg.yml``, ``emac.yml``):
+    ``sb3_ersac/hyperparams/``, package data of a wheel and the one copy to edit in a checkout."""
+    folder = Path(__file__).resolve().parent.parent / "hyperparams"
+    if not (folder / "ersac.yml").is_file():
+        raise FileNotFoundError(f"sb3-ersac's hyperparams folder {folder} has no ersac.yml: reinstall sb3-ersac.")
+    return folder
 
 
 def hyperparams_path(algo: str) -> Path:
