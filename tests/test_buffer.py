@@ -114,7 +114,7 @@ def test_expanded_observation_layout(filled):
     assert samples.observations.shape == (32, 3 + layout.size)
     assert samples.next_observations.shape == (32, 3 + layout.size)
     state, past_steps, mask, weights = layout.unpack(samples.observations)
-    next_state, next_steps, next_mask, _ = layout.unpack(samples.next_observations)
+    next_state, next_steps, _next_mask, _ = layout.unpack(samples.next_observations)
     np.testing.assert_array_equal(state.numpy(), buffer.observations[rows, cols])
     np.testing.assert_array_equal(next_state.numpy(), buffer.next_observations[rows, cols])
 
@@ -143,7 +143,7 @@ def test_act_time_expansion_uses_the_whole_memory(filled):
     env_obs = buffer.observations[10]  # (n_envs, 3)
     expanded = buffer.expand_observations(env_obs)
     layout = buffer.layout
-    state, steps_, mask, weights = layout.unpack(th.as_tensor(expanded))
+    state, steps_, mask, _weights = layout.unpack(th.as_tensor(expanded))
     np.testing.assert_array_equal(state.numpy(), env_obs)
     # with no exclusion, the nearest stored state of a stored observation is itself
     np.testing.assert_allclose(steps_[:, 0, 0, :3].numpy(), env_obs, rtol=1e-6)
@@ -151,7 +151,7 @@ def test_act_time_expansion_uses_the_whole_memory(filled):
 
 
 def test_eta_zero_without_past_state_returns_stock_samples(filled):
-    buffer, _, _ = filled
+    _buffer, _, _ = filled
     env = gym.make("Pendulum-v1")
     plain = EpisodicReplayBuffer(
         1000, env.observation_space, env.action_space, device="cpu", n_envs=2, eta=0.0, use_past_state=False

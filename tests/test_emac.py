@@ -103,7 +103,7 @@ def test_monte_carlo_returns_are_written_at_episode_end_per_column(filled):
 
 
 def test_returns_appear_only_when_the_episode_ends():
-    model, rewards, dones, _ = collect(5)  # column 0: Hopper has not fallen yet (5 random steps)
+    model, _rewards, dones, _ = collect(5)  # column 0: Hopper has not fallen yet (5 random steps)
     memory = model.replay_buffer.memory
     assert not dones[:, 0].any()
     assert th.isnan(memory.episode_return[:5, 0]).all()
@@ -156,7 +156,7 @@ def test_q_mem_matches_a_numpy_brute_force(include_self, temperature, n_neighbor
 
 
 def test_sample_carries_q_mem_of_the_sampled_slots(filled):
-    model, rewards, dones, _ = filled
+    model, _rewards, _dones, _ = filled
     buffer = model.replay_buffer
     np.random.seed(1)
     batch = buffer.sample(16)

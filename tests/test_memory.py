@@ -258,7 +258,7 @@ def test_neighbor_cache_equals_brute_force_through_ring_overwrites(key):
         state = rng.bit_generator.state
         fill_random(cached, n_writes, rng, end_prob=0.05)
         rng.bit_generator.state = state
-        labels, steps = fill_random(brute, n_writes, rng, end_prob=0.05)
+        _labels, _steps = fill_random(brute, n_writes, rng, end_prob=0.05)
         slots = th.arange(cached.n_slots)
         fast = cached.slot_neighbors(slots, key)
         episode, step = brute.slot_meta(slots)

@@ -9,7 +9,7 @@ import pytest
 
 pytest.importorskip("matplotlib")
 
-from sb3_ersac.study import report  # noqa: E402
+from sb3_ersac.study import report
 
 ENVS = ("Pendulum-v1", "MountainCarContinuous-v0")
 TIMESTEPS = np.array([500, 1000, 1500, 2000])

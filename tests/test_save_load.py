@@ -118,5 +118,5 @@ def test_loading_a_stock_sac_zip_gets_one_sentence(tmp_path):
     from stable_baselines3 import SAC
 
     SAC("MlpPolicy", "Pendulum-v1", buffer_size=100).save(tmp_path / "sac")
-    with pytest.raises(ValueError, match="not saved by ERSAC.save"):
+    with pytest.raises(ValueError, match=r"not saved by ERSAC\.save"):
         ERSAC.load(tmp_path / "sac.zip")

@@ -14,11 +14,11 @@ from stable_baselines3.common.env_util import make_vec_env
 
 pytest.importorskip("rl_zoo3")
 
-import sb3_ersac  # noqa: E402
-from sb3_ersac.study.__main__ import main  # noqa: E402
-from sb3_ersac.study.report import write_report  # noqa: E402
-from sb3_ersac.study.runner import _Lock, mean_reward_scale, parse_seeds, parse_variant, plan, run_study  # noqa: E402
-from sb3_ersac.study.wrappers import ScaleReward  # noqa: E402
+import sb3_ersac
+from sb3_ersac.study.__main__ import main
+from sb3_ersac.study.report import write_report
+from sb3_ersac.study.runner import _Lock, mean_reward_scale, parse_seeds, parse_variant, plan, run_study
+from sb3_ersac.study.wrappers import ScaleReward
 
 TINY = {"n_timesteps": 400, "eval_freq": 200, "eval_episodes": 2, "bias_freq": 200}
 PARAMS = ["learning_starts:100", "buffer_size:2000"]

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch as th
@@ -164,8 +164,9 @@ class EpisodicReplayBuffer(MemoryReplayBuffer):
         # Same random draws as ReplayBuffer._get_samples, so seeded runs match stock SAC.
         env_indices = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))
         raw_next_obs = self.next_observations[batch_inds, env_indices, :]
-        observations = self.to_torch(self._normalize_obs(self.observations[batch_inds, env_indices, :], env))
-        next_observations = self.to_torch(self._normalize_obs(raw_next_obs, env))
+        # a Box observation space: _normalize_obs gives back an array, never a dict
+        observations = self.to_torch(cast(np.ndarray, self._normalize_obs(self.observations[batch_inds, env_indices, :], env)))
+        next_observations = self.to_torch(cast(np.ndarray, self._normalize_obs(raw_next_obs, env)))
         actions = self.to_torch(self.actions[batch_inds, env_indices, :])
         dones = self.to_torch(
             (self.dones[batch_inds, env_indices] * (1 - self.timeouts[batch_inds, env_indices])).reshape(-1, 1)

@@ -68,11 +68,10 @@ class QBias:
         return float(np.mean(per_state)), float(np.std(per_state))
 
 
-def _is_soft(model: BaseAlgorithm) -> bool:
-    if isinstance(model, SAC):
-        return True
-    if isinstance(model, TD3):
-        return False
+def _agent(model: BaseAlgorithm) -> SAC | TD3:
+    """``model`` as the SAC- or TD3-family agent it must be; refused in one sentence otherwise."""
+    if isinstance(model, (SAC, TD3)):
+        return model
     raise ValueError(
         f"Q-bias is defined for SAC- and TD3-family agents (SAC, ERSAC, TD3, DDPG, EMAC); got {type(model).__name__}."
     )
@@ -106,22 +105,27 @@ def measure_q_bias(
     critics, Q is their minimum, as in the TD target. The first ``max_steps_per_episode`` states of each
     episode count (the return of later states is cut short by the time limit); episodes are collected until
     ``n_states`` states or ``max_episodes`` episodes."""
-    soft = _is_soft(model)
-    policy = model.policy
-    q_values, mc_returns, n_episodes = [], [], 0
+    agent = _agent(model)
+    policy = agent.policy
+    q_values: list[np.ndarray] = []
+    mc_returns: list[np.ndarray] = []
+    n_episodes = 0
     observation, _ = env.reset(seed=seed)
     while sum(len(q) for q in q_values) < n_states and n_episodes < max_episodes:
-        inputs, actions, log_probs, rewards = [], [], [], []
+        inputs: list[np.ndarray] = []
+        actions: list[np.ndarray] = []
+        log_probs: list[float] = []
+        rewards: list[float] = []
         done = False
         while not done:
             network_input = np.asarray(_policy_input(model, observation), dtype=np.float32)
             with th.no_grad():
-                obs_tensor = th.as_tensor(network_input, device=model.device).unsqueeze(0)
-                if soft:
-                    action, log_prob = model.actor.action_log_prob(obs_tensor)
+                obs_tensor = th.as_tensor(network_input, device=agent.device).unsqueeze(0)
+                if isinstance(agent, SAC):
+                    action, log_prob = agent.actor.action_log_prob(obs_tensor)
                     log_probs.append(float(log_prob.item()))
                 else:
-                    action = model.actor(obs_tensor)
+                    action = agent.actor(obs_tensor)
             scaled_action = action.cpu().numpy()[0]
             observation, reward, terminated, truncated, _ = env.step(policy.unscale_action(scaled_action))
             inputs.append(network_input)
@@ -130,15 +134,15 @@ def measure_q_bias(
             # A task without a time limit would never end here.
             done = terminated or truncated or len(rewards) >= MAX_EPISODE_STEPS
         n_episodes += 1
-        if soft:
-            returns = soft_returns_to_go(np.array(rewards), np.array(log_probs), _ent_coef(model), model.gamma)
+        if isinstance(agent, SAC):
+            returns = soft_returns_to_go(np.array(rewards), np.array(log_probs), _ent_coef(agent), agent.gamma)
         else:
-            returns = discounted_returns_to_go(np.array(rewards), model.gamma)
+            returns = discounted_returns_to_go(np.array(rewards), agent.gamma)
         kept = min(len(rewards), max_steps_per_episode)
         with th.no_grad():
-            obs_batch = th.as_tensor(np.stack(inputs[:kept]), device=model.device)
-            action_batch = th.as_tensor(np.stack(actions[:kept]), device=model.device)
-            q = th.min(th.cat(model.critic(obs_batch, action_batch), dim=1), dim=1).values
+            obs_batch = th.as_tensor(np.stack(inputs[:kept]), device=agent.device)
+            action_batch = th.as_tensor(np.stack(actions[:kept]), device=agent.device)
+            q = th.min(th.cat(agent.critic(obs_batch, action_batch), dim=1), dim=1).values
         q_values.append(q.cpu().numpy().astype(np.float64))
         mc_returns.append(returns[:kept])
         observation, _ = env.reset()
@@ -187,7 +191,7 @@ class QBiasCallback(BaseCallback):
         self._n_measurements = 0
 
     def _init_callback(self) -> None:
-        _is_soft(self.model)
+        _agent(self.model)
         spec = self.training_env.get_attr("spec", indices=[0])[0]
         if spec is None:
             raise ValueError("QBiasCallback needs a training env made from a registered Gymnasium id (its spec is None).")
@@ -197,6 +201,7 @@ class QBiasCallback(BaseCallback):
     def _on_step(self) -> bool:
         if self.num_timesteps - self._last_measured >= self.eval_freq:
             self._last_measured = self.num_timesteps
+            assert self.env is not None  # made by _init_callback
             bias = measure_q_bias(
                 self.model,
                 self.env,

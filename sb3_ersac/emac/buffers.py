@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, cast
 
 import numpy as np
 import torch as th
@@ -138,11 +138,12 @@ class EMACReplayBuffer(MemoryReplayBuffer):
 
     # ---------------------------------------------------------------- sampling
     def sample(self, batch_size: int, env: VecNormalize | None = None) -> EMACReplayBufferSamples:  # type: ignore[override]
-        if self.return_priority == 0:
-            return super().sample(batch_size, env)  # SB3's draws: uniform over rows, then columns
+        # ReplayBuffer.sample ends in this class's _get_samples, so its batch is an EMACReplayBufferSamples.
+        if self.return_priority == 0:  # SB3's draws: uniform over rows, then columns
+            return cast(EMACReplayBufferSamples, super().sample(batch_size, env))
         slots = self.sample_slots(batch_size)
         if slots is None:  # no episode has ended yet
-            return super().sample(batch_size, env)
+            return cast(EMACReplayBufferSamples, super().sample(batch_size, env))
         return self._get_samples(slots // self.n_envs, env, env_indices=slots % self.n_envs)
 
     def priorities(self) -> np.ndarray | None:

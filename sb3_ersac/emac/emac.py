@@ -18,6 +18,7 @@ from stable_baselines3.common.noise import ActionNoise, NormalActionNoise
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import polyak_update
+from stable_baselines3.td3.policies import TD3Policy
 from stable_baselines3.td3.td3 import TD3
 from torch.nn import functional as F
 
@@ -100,7 +101,7 @@ class EMAC(TD3):
 
     def __init__(
         self,
-        policy: str | type[BasePolicy],
+        policy: str | type[TD3Policy],
         env: GymEnv | str,
         learning_rate: float | Schedule = 1e-3,
         buffer_size: int = 100_000,
@@ -283,7 +284,7 @@ class EMAC(TD3):
         )
 
     @classmethod
-    def load(  # type: ignore[override]
+    def load(
         cls: type[SelfEMAC],
         path: str | pathlib.Path | io.BufferedIOBase,
         env: GymEnv | None = None,

@@ -9,6 +9,7 @@ import io
 import pathlib
 import warnings
 import zipfile
+from collections.abc import Iterable
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -291,7 +292,7 @@ class ERSAC(SAC):
             observation = self.expand_observation(observation)  # type: ignore[arg-type]
         return self.policy.predict(observation, state, episode_start, deterministic)
 
-    def learn(  # type: ignore[override]
+    def learn(
         self: SelfERSAC,
         total_timesteps: int,
         callback: MaybeCallback = None,
@@ -323,8 +324,8 @@ class ERSAC(SAC):
     def save(
         self,
         path: str | pathlib.Path | io.BufferedIOBase,
-        exclude: list[str] | None = None,
-        include: list[str] | None = None,
+        exclude: Iterable[str] | None = None,
+        include: Iterable[str] | None = None,
     ) -> None:
         """Save like SB3, plus the episodic memory that acting needs (``episodic_memory.pt``)."""
         archive_bytes = io.BytesIO()
@@ -335,7 +336,7 @@ class ERSAC(SAC):
             file.write(archive_bytes.getvalue())
 
     @classmethod
-    def load(  # type: ignore[override]
+    def load(
         cls: type[SelfERSAC],
         path: str | pathlib.Path | io.BufferedIOBase,
         env: GymEnv | None = None,

@@ -295,8 +295,8 @@ def qbias_rows(runs: list[StudyRun], variants: list[str]) -> list[dict]:
     rows = []
     for env in _envs(runs):
         for variant in variants:
-            logs = [read_bias(run.path / "progress.csv") for run in runs if run.env == env and run.variant == variant]
-            logs = [log for log in logs if log is not None]
+            read = [read_bias(run.path / "progress.csv") for run in runs if run.env == env and run.variant == variant]
+            logs = [log for log in read if log is not None]
             if not logs:
                 continue
             timesteps, bias = _stack([(log[0], log[1]) for log in logs])
@@ -345,7 +345,7 @@ def eta_ablation_rows(runs: list[StudyRun]) -> list[dict]:
         seeds = _shared_seeds(in_env)
         by_eta: dict[float, dict[int, StudyRun]] = defaultdict(dict)
         for run in in_env:
-            if run.seed in seeds:
+            if run.seed in seeds and run.eta is not None:  # (family has only runs with an eta)
                 by_eta[run.eta].setdefault(run.seed, run)  # one run per seed where two variants share an eta
         for eta, by_seed in sorted(by_eta.items()):
             chosen = [run for _, run in sorted(by_seed.items())]
@@ -572,7 +572,7 @@ def write_report(
     present = {run.variant for run in runs}
     variants = [variant for variant in (main_variants or MAIN_VARIANTS) if variant in present]
     main = [run for run in runs if run.variant in variants]
-    left_out = []
+    left_out: list[StudyRun] = []
     if matched_seeds:
         kept = matched_seed_runs(main)
         # by folder: StudyRun's dataclass equality would compare the evaluation arrays
@@ -581,27 +581,12 @@ def write_report(
         main = kept
     for run in left_out:
         print(f"left out of the tables: {run.variant} {run.env} seed {run.seed} (not every variant has this seed)")
-    written = []
+    written: list[Path] = []
+    aggregate: list[dict] = []
     if main:
-        rows = table_rows(main, variants)
-        (out_dir / "table.md").write_text(format_table(rows, variants))
-        (out_dir / "table_curve_mean.md").write_text(format_table(rows, variants, "curve_"))
-        written += [out_dir / "table.md", out_dir / "table_curve_mean.md", _write_csv(out_dir / "table.csv", rows)]
         aggregate = aggregate_rows(main, variants, bootstrap_samples, seed)
-        written += _write_aggregate(aggregate, out_dir)
-        for env in _envs(main):
-            written += _write_curves(curve_rows(main, variants, env), env, out_dir)
-        bias = qbias_rows(main, variants)
-        if bias:
-            written += _write_qbias(bias, out_dir)
-            (out_dir / "qbias_final.md").write_text(format_final_bias(bias, variants))
-            written.append(out_dir / "qbias_final.md")
-    ablation = eta_ablation_rows(runs)
-    if ablation:
-        written += _write_eta_ablation(ablation, out_dir)
-        (out_dir / "eta_ablation.md").write_text(format_eta_ablation(ablation))
-        (out_dir / "eta_ablation_curve_mean.md").write_text(format_eta_ablation(ablation, "curve_"))
-        written += [out_dir / "eta_ablation.md", out_dir / "eta_ablation_curve_mean.md"]
+        written += _write_main(main, variants, aggregate, out_dir)
+    written += _write_ablation_files(eta_ablation_rows(runs), out_dir)
     if runs:
         written.append(_write_csv(out_dir / "runs.csv", run_rows(runs)))
     if main:
@@ -609,3 +594,30 @@ def write_report(
     for path in written:
         print(f"wrote {path}")
     return written
+
+
+def _write_main(main: list[StudyRun], variants: list[str], aggregate: list[dict], out_dir: Path) -> list[Path]:
+    """Table 1 (both statistics), the IQM figure, the curves per task and the Q bias of the main variants' runs."""
+    rows = table_rows(main, variants)
+    (out_dir / "table.md").write_text(format_table(rows, variants))
+    (out_dir / "table_curve_mean.md").write_text(format_table(rows, variants, "curve_"))
+    written = [out_dir / "table.md", out_dir / "table_curve_mean.md", _write_csv(out_dir / "table.csv", rows)]
+    written += _write_aggregate(aggregate, out_dir)
+    for env in _envs(main):
+        written += _write_curves(curve_rows(main, variants, env), env, out_dir)
+    bias = qbias_rows(main, variants)
+    if bias:
+        written += _write_qbias(bias, out_dir)
+        (out_dir / "qbias_final.md").write_text(format_final_bias(bias, variants))
+        written.append(out_dir / "qbias_final.md")
+    return written
+
+
+def _write_ablation_files(ablation: list[dict], out_dir: Path) -> list[Path]:
+    """The eta ablation's figure, CSV and both tables; nothing without ablation runs."""
+    if not ablation:
+        return []
+    written = _write_eta_ablation(ablation, out_dir)
+    (out_dir / "eta_ablation.md").write_text(format_eta_ablation(ablation))
+    (out_dir / "eta_ablation_curve_mean.md").write_text(format_eta_ablation(ablation, "curve_"))
+    return [*written, out_dir / "eta_ablation.md", out_dir / "eta_ablation_curve_mean.md"]

@@ -271,7 +271,7 @@ def _versions() -> dict[str, str]:
 def _duration(seconds: float) -> str:
     if seconds < 60:
         return f"{seconds:.0f}s"
-    minutes = int(round(seconds / 60))
+    minutes = round(seconds / 60)
     return f"{minutes // 60}h{minutes % 60:02d}m" if minutes >= 60 else f"{minutes}m"
 
 
@@ -332,6 +332,114 @@ def _alive(pid: int) -> bool:
     return True
 
 
+@dataclass
+class _Child:
+    """A training run in progress: its process, and what its ``run.json`` will record."""
+
+    process: subprocess.Popen
+    started: float
+    command: list[str]
+    code: dict[str, str | bool | None]  # the code as the child imports it (_code_version at its start)
+    control_scale: float | None
+
+
+class _Scheduler:
+    """The state of one :func:`run_study` call: what is left, what runs, what failed, what runs cost so far."""
+
+    def __init__(self, specs: Sequence[RunSpec], study_dir: Path, workers: int, extra_params: Sequence[str]):
+        self.study_dir = study_dir
+        self.workers = workers
+        self.extra_params = extra_params
+        self.environment = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+        self.total = len(specs)
+        self.todo = [spec for spec in specs if not is_finished(spec, study_dir)]
+        self.running: dict[RunSpec, _Child] = {}
+        self.failed: list[RunSpec] = []
+        self.walls: dict[str, list[float]] = {}
+
+    def drop_orphans(self) -> None:
+        """A control run whose ERSAC run failed cannot start: it fails too."""
+        for spec in list(self.todo):
+            source = spec.source()
+            if source is not None and source in self.failed:
+                print(f"cannot start {spec.label}: {source.label} failed", flush=True)
+                self.todo.remove(spec)
+                self.failed.append(spec)
+
+    def ready(self) -> list[RunSpec]:
+        """The runs to start now: not waiting for their ERSAC run, as many as there are free workers."""
+
+        def blocked(spec: RunSpec) -> bool:
+            source = spec.source()
+            return source is not None and not is_finished(source, self.study_dir)
+
+        return [spec for spec in self.todo if not blocked(spec)][: max(self.workers - len(self.running), 0)]
+
+    def start(self, spec: RunSpec) -> None:
+        """Start ``spec`` in a fresh folder (a half-finished one is deleted); a run that cannot be set up fails."""
+        self.todo.remove(spec)
+        folder = spec.folder(self.study_dir)
+        if folder.exists():
+            print(f"redoing {spec.label}: its folder has no run.json (stopped half-way)", flush=True)
+            shutil.rmtree(folder)
+        folder.mkdir(parents=True)
+        try:
+            control_scale = _control_scale(spec, self.study_dir)
+            command = _train_command(spec, self.study_dir, self.extra_params, control_scale)
+        except RuntimeError as error:
+            print(f"cannot start {spec.label}: {error}", flush=True)
+            self.failed.append(spec)
+            return
+        log = open(folder / "train.log", "w")
+        # `python -m` puts the working directory first on sys.path: run from the code root, so
+        # every child trains with the sb3_ersac this runner imported (and run.json names it).
+        process = subprocess.Popen(
+            command,
+            env=self.environment,
+            cwd=CODE_ROOT,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            preexec_fn=_die_with_parent,
+        )
+        log.close()
+        # the code as the child imports it, not as it may be by the time the run ends
+        self.running[spec] = _Child(process, time.time(), command, _code_version(), control_scale)
+        print(f"started {spec.label} ({spec.n_timesteps} steps)", flush=True)
+
+    def collect(self) -> None:
+        """Record every child that has exited: ``run.json`` for a clean exit, a failure otherwise."""
+        for spec, child in list(self.running.items()):
+            if child.process.poll() is None:
+                continue
+            del self.running[spec]
+            wall = time.time() - child.started
+            if child.process.returncode != 0:
+                log = spec.folder(self.study_dir) / "train.log"
+                print(f"FAILED {spec.label} (exit {child.process.returncode}); see {log}", flush=True)
+                self.failed.append(spec)
+                continue
+            try:
+                info = _write_run_info(spec, self.study_dir, child.command, child.code, wall, child.control_scale)
+            except RuntimeError as error:
+                print(f"FAILED {spec.label}: {error}", flush=True)
+                self.failed.append(spec)
+                continue
+            self.walls.setdefault(spec.variant, []).append(wall)
+            done = self.total - len(self.todo) - len(self.running) - len(self.failed)
+            print(
+                f"[{done}/{self.total}] finished {spec.label} in {_duration(wall)}: best mean eval reward "
+                f"{info['best_mean_reward']:.1f}; {_estimate(self.todo, self.running, self.walls, self.workers)}",
+                flush=True,
+            )
+
+    def stop(self) -> None:
+        """Terminate the running children and wait for them; their folders stay unfinished."""
+        for child in self.running.values():
+            child.process.terminate()
+        for child in self.running.values():
+            child.process.wait()
+
+
 def run_study(
     specs: Sequence[RunSpec],
     study_dir: str | os.PathLike,
@@ -346,100 +454,39 @@ def run_study(
     # Absolute, because the children run from the code root (below).
     study_dir = Path(study_dir).resolve()
     workers = workers or os.cpu_count() or 1
-    environment = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     with _Lock(study_dir):
-        todo = [spec for spec in specs if not is_finished(spec, study_dir)]
+        scheduler = _Scheduler(specs, study_dir, workers, extra_params)
         for spec in specs:
-            if spec not in todo:
+            if spec not in scheduler.todo:
                 check_same_settings(spec, study_dir)
-        total, skipped = len(specs), len(specs) - len(todo)
         print(
-            f"study {study_dir}: {total} runs, {skipped} already finished, {len(todo)} to train, {workers} workers", flush=True
+            f"study {study_dir}: {len(specs)} runs, {len(specs) - len(scheduler.todo)} already finished, "
+            f"{len(scheduler.todo)} to train, {workers} workers",
+            flush=True,
         )
-        running: dict[RunSpec, tuple[subprocess.Popen, float, list[str], dict]] = {}
-        failed: list[RunSpec] = []
-        walls: dict[str, list[float]] = {}
 
         def stop(signum, frame):
-            for process, *_ in running.values():
-                process.terminate()
-            for process, *_ in running.values():
-                process.wait()
+            scheduler.stop()
             raise KeyboardInterrupt(f"stopped by signal {signum}; unfinished runs will be redone next time")
 
         previous = signal.signal(signal.SIGTERM, stop)
         try:
-            while todo or running:
-                for spec in [spec for spec in todo if spec.source() in failed]:
-                    print(f"cannot start {spec.label}: {spec.source().label} failed", flush=True)
-                    todo.remove(spec)
-                    failed.append(spec)
-                blocked = {spec for spec in todo if spec.source() and not is_finished(spec.source(), study_dir)}
-                for spec in [spec for spec in todo if spec not in blocked][: max(workers - len(running), 0)]:
-                    todo.remove(spec)
-                    folder = spec.folder(study_dir)
-                    if folder.exists():
-                        print(f"redoing {spec.label}: its folder has no run.json (stopped half-way)", flush=True)
-                        shutil.rmtree(folder)
-                    folder.mkdir(parents=True)
-                    try:
-                        control_scale = _control_scale(spec, study_dir)
-                        command = _train_command(spec, study_dir, extra_params, control_scale)
-                    except RuntimeError as error:
-                        print(f"cannot start {spec.label}: {error}", flush=True)
-                        failed.append(spec)
-                        continue
-                    log = open(folder / "train.log", "w")
-                    # `python -m` puts the working directory first on sys.path: run from the code root, so
-                    # every child trains with the sb3_ersac this runner imported (and run.json names it).
-                    process = subprocess.Popen(
-                        command,
-                        env=environment,
-                        cwd=CODE_ROOT,
-                        stdout=log,
-                        stderr=subprocess.STDOUT,
-                        preexec_fn=_die_with_parent,
-                    )
-                    log.close()
-                    # the code as the child imports it, not as it may be by the time the run ends
-                    running[spec] = (process, time.time(), command, _code_version(), control_scale)
-                    print(f"started {spec.label} ({spec.n_timesteps} steps)", flush=True)
-                for spec, (process, started, command, code, control_scale) in list(running.items()):
-                    if process.poll() is None:
-                        continue
-                    del running[spec]
-                    wall = time.time() - started
-                    if process.returncode == 0:
-                        try:
-                            info = _write_run_info(spec, study_dir, command, code, wall, control_scale)
-                        except RuntimeError as error:
-                            print(f"FAILED {spec.label}: {error}", flush=True)
-                            failed.append(spec)
-                            continue
-                        walls.setdefault(spec.variant, []).append(wall)
-                        done = total - len(todo) - len(running) - len(failed)
-                        print(
-                            f"[{done}/{total}] finished {spec.label} in {_duration(wall)}: best mean eval reward "
-                            f"{info['best_mean_reward']:.1f}; {_estimate(todo, running, walls, workers)}",
-                            flush=True,
-                        )
-                    else:
-                        print(
-                            f"FAILED {spec.label} (exit {process.returncode}); see {spec.folder(study_dir) / 'train.log'}",
-                            flush=True,
-                        )
-                        failed.append(spec)
-                if running:
+            while scheduler.todo or scheduler.running:
+                scheduler.drop_orphans()
+                for spec in scheduler.ready():
+                    scheduler.start(spec)
+                scheduler.collect()
+                if scheduler.running:
                     time.sleep(poll_s)
         finally:
             signal.signal(signal.SIGTERM, previous)
-            for process, *_ in running.values():
-                process.terminate()
-                process.wait()
-    return failed
+            for child in scheduler.running.values():
+                child.process.terminate()
+                child.process.wait()
+    return scheduler.failed
 
 
-def _estimate(todo: Sequence[RunSpec], running: dict, walls: dict[str, list[float]], workers: int) -> str:
+def _estimate(todo: Sequence[RunSpec], running: dict[RunSpec, _Child], walls: dict[str, list[float]], workers: int) -> str:
     """Time left: each remaining run costs the mean wall time of its variant so far (of all runs if new)."""
     every = [wall for values in walls.values() for wall in values]
     if not every:

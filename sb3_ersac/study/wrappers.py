@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import SupportsFloat
 
 import gymnasium as gym
 from gymnasium.core import ActType, ObsType
@@ -21,8 +22,8 @@ class ScaleReward(gym.RewardWrapper, gym.utils.RecordConstructorArgs):
         gym.RewardWrapper.__init__(self, env)
         self.scale = float(scale)
 
-    def reward(self, reward: float) -> float:
-        return self.scale * reward
+    def reward(self, reward: SupportsFloat) -> float:
+        return self.scale * float(reward)
 
 
 __all__ = ["ScaleReward"]
