@@ -152,9 +152,9 @@ def measure_q_bias(
 class QBiasCallback(BaseCallback):
     """Every ``eval_freq`` env steps, log the critic's bias on fresh episodes (DESIGN.md section 7).
 
-    Logged under ``bias/``: ``mean`` (Q - MC return), ``normalized`` (mean of bias / max(|MC return|, 10)),
+    Logged under ``bias/``: ``mean`` (Q - MC return), ``normalized`` (mean of ``bias / max(|MC return|, 10)``),
     ``q_mean``, ``mc_return_mean``, ``mc_return_abs_mean``, ``redq_normalized`` and ``redq_normalized_std`` (REDQ's:
-    per-state bias over the mean |MC return|, its mean and std), ``n_states``, ``n_episodes``. The episodes run
+    per-state bias over the mean ``|MC return|``, its mean and std), ``n_states``, ``n_episodes``. The episodes run
     on a separate copy of the training task (its spec without the wrappers, so no reward wrapper changes the
     return), seeded from ``seed`` so every measurement sees new starts.
     For ERSAC, the MC return is that of the env reward, while its critic is trained on ``r + eta r^p``:

@@ -42,7 +42,8 @@ def _specs(args: argparse.Namespace):
     )
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
+    """The command line of ``python -m sb3_ersac.study`` (its sub-commands ``run``, ``status`` and ``report``)."""
     parser = argparse.ArgumentParser(
         prog="python -m sb3_ersac.study", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -66,6 +67,11 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="per task, only the seeds every variant of the task has finished (for a study stopped part-way)",
     )
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
     args = parser.parse_args(argv)
 
     if args.command == "report":
