@@ -1,58 +1,54 @@
-"""Quickstart through rl-zoo3: train ERSAC and stock SAC side by side on one task, save a learning-curve PNG.
+"""Quickstart through rl-zoo3: train ERSAC and stock SAC side by side on one task, then the study's report.
 
-Both are trained by the literal rl-zoo3 command, at the same time (one CPU thread each), with the
-packaged configs (same shared settings; SAC just has no episodic memory)::
+This is the study (``python -m sb3_ersac.study``) on one task and one seed, the same as::
 
-    python -m rl_zoo3.train --algo ersac --env Pendulum-v1 --seed 0 --eval-freq 1000 --eval-episodes 5 ...
-    python -m rl_zoo3.train --algo sac   --env Pendulum-v1 --seed 0 --eval-freq 1000 --eval-episodes 5 ...
+    python -m sb3_ersac.study run --algos ersac sac --envs Pendulum-v1 --seeds 0 --eval-episodes 5 \\
+        --workers 2 --study-dir logs/quickstart
+    python -m sb3_ersac.study report --study-dir logs/quickstart --out logs/quickstart/report
 
-rl-zoo3's EvalCallback logs ``evaluations.npz``; the plot and the table are read from those files.
-Pendulum-v1's config has 20 000 steps, about one update per step each (tens of minutes on a
-2-core CPU); ``-n`` shortens it::
+Each run is the literal ``python -m rl_zoo3.train --algo ersac|sac ...`` with the packaged configs (same
+shared settings; SAC just has no episodic memory), one CPU thread each, both at the same time. The report
+writes ``table.md`` (best mean evaluation reward) and ``curves_<env>.png`` (the learning curves). Pendulum-v1's
+config has 20 000 steps, about one update per step each (tens of minutes on a 2-core CPU); ``-n`` shortens
+it. Run it again to resume: finished runs are skipped::
 
     python examples/zoo_quickstart.py                          # Pendulum-v1, 20 000 steps
-    python examples/zoo_quickstart.py --env InvertedPendulum-v5 --output inverted_pendulum.png
-    python examples/zoo_quickstart.py -n 3000 --eval-freq 500  # 3 minutes on a busy 2-core machine
+    python examples/zoo_quickstart.py --env InvertedPendulum-v5
+    python examples/zoo_quickstart.py -n 3000 --eval-freq 500  # a few minutes on a busy 2-core machine
 """
 
 import argparse
+import sys
+from pathlib import Path
 
-from sb3_ersac.zoo.results import plot_learning_curves, results_table, run_commands, train_command
+from sb3_ersac.study.__main__ import main as study
 
 
-def main() -> None:
+def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="Pendulum-v1")
     parser.add_argument("-n", "--n-timesteps", type=int, default=None, help="default: the config's budget")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--eval-freq", type=int, default=1000)
+    parser.add_argument("--eval-freq", type=int, default=None, help="default: the study's (1000; 100 on InvertedPendulum)")
     parser.add_argument("--eval-episodes", type=int, default=5)
-    parser.add_argument("-f", "--log-folder", default="logs/quickstart")
-    parser.add_argument("--output", default=None, help="PNG path (default: <log-folder>/ersac_vs_sac_<env>.png)")
+    parser.add_argument("-f", "--log-folder", default="logs/quickstart", help="the study folder")
     args = parser.parse_args()
 
-    algos = ["ersac", "sac"]
-    commands = [
-        train_command(
-            algo,
-            args.env,
-            args.seed,
-            args.log_folder,
-            n_timesteps=args.n_timesteps,
-            eval_freq=args.eval_freq,
-            eval_episodes=args.eval_episodes,
-            extra=["--verbose", "0"],
-        )
-        for algo in algos
-    ]
-    run_commands(commands, jobs=len(commands))
-    output = args.output or f"{args.log_folder}/ersac_vs_sac_{args.env}.png"
-    print(
-        "learning curves saved to",
-        plot_learning_curves(args.log_folder, algos, args.env, output, title=f"{args.env}: ERSAC vs SAC"),
-    )
-    print(results_table(args.log_folder, algos, [args.env]))
+    grid = ["--algos", "ersac", "sac", "--envs", args.env, "--seeds", str(args.seed)]
+    grid += ["--eval-episodes", str(args.eval_episodes), "--study-dir", args.log_folder]
+    if args.n_timesteps is not None:
+        grid += ["-n", str(args.n_timesteps)]
+    if args.eval_freq is not None:
+        grid += ["--eval-freq", str(args.eval_freq)]
+    failed = study(["run", *grid, "--workers", "2"])
+    if failed:
+        return failed
+    report = Path(args.log_folder, "report")
+    study(["report", "--study-dir", args.log_folder, "--out", str(report)])
+    print((report / "table.md").read_text())
+    print("learning curves:", report / f"curves_{args.env}.png")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -3,8 +3,8 @@
 The runner writes ``<study>/runs/<variant>/<env>/seed<k>/`` with ``progress.csv`` (SB3's CSV log), rl-zoo3's
 ``<algo>/<env>_1/evaluations.npz`` and, last, ``run.json``: a run counts only once ``run.json`` exists.
 The score of a run is its best mean evaluation reward (max over evaluations of the mean over episodes), the
-metric of the paper's Table 1. Every PNG gets a CSV beside it holding exactly the numbers plotted, so a
-figure can be checked or redrawn without the runs.
+metric of the paper's Table 1, read from rl-zoo3's ``evaluations.npz`` (:func:`find_runs`). Every PNG gets a
+CSV beside it holding exactly the numbers plotted, so a figure can be checked or redrawn without the runs.
 """
 
 from __future__ import annotations
@@ -12,18 +12,78 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 from collections import defaultdict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 from sb3_ersac.common.callbacks import read_csv_log
-from sb3_ersac.zoo.results import Run, find_runs
 
 # Table 1's columns, in this order; the other variants (ablations) only appear in their own figures.
 MAIN_VARIANTS = ("ersac", "sac", "sac-rscale", "td3", "ddpg", "emac")
+
+
+@dataclass
+class Run:
+    """One rl-zoo3 training run: its folder, seed and evaluations (SB3's ``EvalCallback`` log)."""
+
+    path: Path
+    algo: str
+    env: str
+    seed: int | None
+    timesteps: np.ndarray  # (n_evaluations,)
+    results: np.ndarray  # (n_evaluations, n_eval_episodes)
+
+    @property
+    def mean_curve(self) -> np.ndarray:
+        return self.results.mean(axis=1)
+
+    @property
+    def best_mean_reward(self) -> float:
+        """Best mean evaluation reward: the highest mean over the evaluation episodes of one evaluation."""
+        return float(self.mean_curve.max())
+
+
+def _run_seed(run_dir: Path, env: str) -> int | None:
+    args_file = run_dir / env / "args.yml"
+    if not args_file.is_file():
+        return None
+    with open(args_file) as file:
+        # rl-zoo3 writes an OrderedDict: the same loader as its enjoy.py.
+        args = yaml.load(file, Loader=yaml.UnsafeLoader)
+    seed = dict(args).get("seed")
+    return None if seed is None else int(seed)
+
+
+def find_runs(log_folder: str | os.PathLike, algo: str, env: str, finished_only: bool = True) -> list[Run]:
+    """The runs of ``algo`` on ``env`` under ``log_folder`` (rl-zoo3's layout) with evaluations, oldest first.
+
+    rl-zoo3's ``--eval-freq F --eval-episodes E`` writes ``<log-folder>/<algo>/<env>_<id>/evaluations.npz``
+    (``timesteps``, and ``results`` with one row of E episode rewards per evaluation) and ``<env>/args.yml``
+    with the seed. ``finished_only``: only runs that saved their final model (``<run>/<env>.zip``)."""
+    algo_dir = Path(log_folder, algo)
+    if not algo_dir.is_dir():
+        return []
+    # <env>_<id>, or <env>_<id>_<uuid> for runs made with -uuid
+    pattern = re.compile(rf"^{re.escape(env)}_\d+(_[0-9a-f-]+)?$")
+    candidates = []
+    for run_dir in algo_dir.iterdir():
+        finished = (run_dir / f"{env}.zip").is_file() or not finished_only
+        if pattern.match(run_dir.name) and (run_dir / "evaluations.npz").is_file() and finished:
+            candidates.append(((run_dir / "evaluations.npz").stat().st_mtime, run_dir.name, run_dir))
+    runs = []
+    for _, _, run_dir in sorted(candidates):
+        evaluations = run_dir / "evaluations.npz"
+        with np.load(evaluations) as data:
+            timesteps, results = np.asarray(data["timesteps"]), np.asarray(data["results"], dtype=np.float64)
+        if results.size == 0:
+            continue
+        runs.append(Run(run_dir, algo, env, _run_seed(run_dir, env), timesteps, results.reshape(len(timesteps), -1)))
+    return runs
 
 
 @dataclass

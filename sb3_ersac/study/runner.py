@@ -1,7 +1,7 @@
 """A resumable grid of rl-zoo3 training runs: every missing (variant, env, seed), a few at a time.
 
-Each run is the literal ``python -m rl_zoo3.train`` command (``sb3_ersac.zoo.results.train_command``) with
-sb3-ersac's packaged config of its algorithm, written to its own folder::
+Each run is the literal ``python -m rl_zoo3.train`` command (:func:`train_command`) with sb3-ersac's packaged
+config of its algorithm, written to its own folder::
 
     <study>/runs/<variant>/<env>/seed<k>/
         train.log                           the run's stdout and stderr
@@ -38,8 +38,8 @@ from pathlib import Path
 import yaml
 
 from sb3_ersac.common.callbacks import read_csv_log
+from sb3_ersac.study.report import find_runs
 from sb3_ersac.zoo import hyperparams_path
-from sb3_ersac.zoo.results import find_runs, train_command
 
 ALGORITHMS = ("ersac", "sac", "td3", "ddpg", "emac")
 CODE_ROOT = Path(__file__).resolve().parents[2]  # the folder that holds the sb3_ersac package
@@ -182,7 +182,10 @@ def _control_scale(spec: RunSpec, study_dir: Path) -> float | None:
     return scale
 
 
-def _train_command(spec: RunSpec, study_dir: Path, extra_params: Sequence[str], control_scale: float | None) -> list[str]:
+def train_command(spec: RunSpec, study_dir: Path, extra_params: Sequence[str], control_scale: float | None) -> list[str]:
+    """``python -m rl_zoo3.train`` for one run: sb3-ersac's packaged ``<algo>.yml`` (also for sac/td3/ddpg: the
+    shared settings of a fair comparison), one torch thread, the run's folder, and through ``-params`` the
+    study's callbacks, the ablation's eta and the control's reward scale."""
     folder = spec.folder(study_dir)
     callbacks = [
         {"sb3_ersac.common.callbacks.CSVLogCallback": {"folder": str(folder)}},
@@ -196,17 +199,10 @@ def _train_command(spec: RunSpec, study_dir: Path, extra_params: Sequence[str], 
         wrapper = {"sb3_ersac.study.wrappers.ScaleReward": {"scale": control_scale}}
         params.append(f"env_wrapper:{wrapper!r}")
     params += list(extra_params)
-    return train_command(
-        spec.algo,
-        spec.env,
-        spec.seed,
-        folder,
-        n_timesteps=spec.n_timesteps,
-        eval_freq=spec.eval_freq,
-        eval_episodes=spec.eval_episodes,
-        unique=False,
-        extra=["-params", *params],
-    )
+    command = [sys.executable, "-m", "rl_zoo3.train", "--algo", spec.algo, "--env", spec.env, "--seed", str(spec.seed)]
+    command += ["--eval-freq", str(spec.eval_freq), "--eval-episodes", str(spec.eval_episodes), "-f", str(folder)]
+    command += ["--conf-file", str(hyperparams_path(spec.algo)), "--num-threads", "1", "-n", str(spec.n_timesteps)]
+    return [*command, "-params", *params]
 
 
 def _write_run_info(
@@ -385,7 +381,7 @@ class _Scheduler:
         folder.mkdir(parents=True)
         try:
             control_scale = _control_scale(spec, self.study_dir)
-            command = _train_command(spec, self.study_dir, self.extra_params, control_scale)
+            command = train_command(spec, self.study_dir, self.extra_params, control_scale)
         except RuntimeError as error:
             print(f"cannot start {spec.label}: {error}", flush=True)
             self.failed.append(spec)
