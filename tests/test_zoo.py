@@ -5,7 +5,9 @@ puts ``sb3_ersac_zoo.pth`` into site-packages and registers ``ersac`` with rl-zo
 """
 
 import argparse
+import importlib.metadata
 import importlib.util
+import inspect
 import json
 import os
 import subprocess
@@ -20,7 +22,14 @@ pytest.importorskip("rl_zoo3")
 optuna = pytest.importorskip("optuna")
 
 from sb3_ersac import ERSAC  # noqa: E402
-from sb3_ersac.zoo import hyperparams_dir, hyperparams_path, register  # noqa: E402
+from sb3_ersac.zoo import (  # noqa: E402
+    EXPERIMENT_MANAGER_ARGUMENTS,
+    RL_ZOO3_PATCHED,
+    TESTED_RL_ZOO3,
+    hyperparams_dir,
+    hyperparams_path,
+    register,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 CHILD_ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
@@ -80,6 +89,41 @@ def test_startup_imports_only_the_tiny_hook(installed):
     heavy = {name for name in modules if name.split(".")[0] in {"torch", "numpy", "sb3_ersac", "rl_zoo3", "optuna", "yaml"}}
     assert heavy == set()
     assert "_sb3_ersac_zoo_hook" in result.stderr  # listed by -X importtime
+
+
+def test_rl_zoo3_still_has_what_the_start_up_hook_patches():
+    """A new rl-zoo3 that moves what the hook patches fails here in one sentence, not deep in a subprocess."""
+    import _sb3_ersac_zoo_hook
+
+    assert set(_sb3_ersac_zoo_hook.HOOKS) == set(RL_ZOO3_PATCHED)  # the hook and sb3_ersac.zoo name the same modules
+    version = importlib.metadata.version("rl_zoo3")
+
+    def moved(what: str) -> None:
+        pytest.fail(
+            f"rl-zoo3 {version} {what}, which sb3-ersac's start-up hook patches (tested on rl-zoo3 {TESTED_RL_ZOO3}): "
+            "update sb3_ersac/zoo/__init__.py and the list in docs/rl-zoo3.md.",
+            pytrace=False,
+        )
+
+    for module_name, names in RL_ZOO3_PATCHED.items():
+        if importlib.util.find_spec(module_name) is None:
+            moved(f"has no module {module_name}")
+        module = importlib.import_module(module_name)
+        for name in names:
+            if not hasattr(module, name):
+                moved(f"has no {module_name}.{name}")
+            if name != "ExperimentManager" and not isinstance(getattr(module, name), dict):
+                moved(f"has {module_name}.{name} as a {type(getattr(module, name)).__name__}, not a dict")
+    import rl_zoo3
+    from rl_zoo3.exp_manager import ExperimentManager
+    from rl_zoo3.utils import ALGOS
+
+    if getattr(rl_zoo3, "ALGOS", None) is not ALGOS:
+        moved("no longer re-exports rl_zoo3.utils.ALGOS as rl_zoo3.ALGOS (the dict rl_zoo3.enjoy reads)")
+    parameters = inspect.signature(ExperimentManager.__init__).parameters  # the original's, through functools.wraps
+    missing = [name for name in EXPERIMENT_MANAGER_ARGUMENTS if name not in parameters]
+    if missing:
+        moved(f"has no ExperimentManager.__init__ argument {', '.join(missing)}")
 
 
 REGISTRY_PROBE = """

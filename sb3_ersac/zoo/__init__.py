@@ -33,6 +33,9 @@ from types import ModuleType
 from typing import Any
 
 __all__ = [
+    "EXPERIMENT_MANAGER_ARGUMENTS",
+    "RL_ZOO3_PATCHED",
+    "TESTED_RL_ZOO3",
     "ZOO_ALGOS",
     "algorithms",
     "default_storage",
@@ -51,6 +54,26 @@ ZOO_ALGOS: dict[str, tuple[str, str]] = {
 }
 
 _PATCHED = "_sb3_ersac_patched"
+
+# What the hooks below patch in rl-zoo3: module -> the names they use there (listed in docs/rl-zoo3.md).
+# tests/test_zoo.py fails in one sentence if a new rl-zoo3 moves one of them.
+TESTED_RL_ZOO3 = "2.9.2"
+RL_ZOO3_PATCHED: dict[str, tuple[str, ...]] = {
+    "rl_zoo3.utils": ("ALGOS",),
+    "rl_zoo3.hyperparams_opt": ("HYPERPARAMS_SAMPLER", "HYPERPARAMS_CONVERTER"),
+    "rl_zoo3.exp_manager": ("ExperimentManager",),
+}
+# The arguments of ExperimentManager.__init__ that on_rl_zoo3_exp_manager reads or fills in.
+EXPERIMENT_MANAGER_ARGUMENTS = (
+    "algo",
+    "env_id",
+    "log_folder",
+    "config",
+    "optimize_hyperparameters",
+    "trial_id",
+    "storage",
+    "study_name",
+)
 
 
 def hyperparams_dir() -> Path:
