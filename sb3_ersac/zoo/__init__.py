@@ -33,6 +33,9 @@ from types import ModuleType
 from typing import Any
 
 __all__ = [
+    "EXPERIMENT_MANAGER_ARGUMENTS",
+    "RL_ZOO3_PATCHED",
+    "TESTED_RL_ZOO3",
     "ZOO_ALGOS",
     "algorithms",
     "default_storage",
@@ -52,18 +55,34 @@ ZOO_ALGOS: dict[str, tuple[str, str]] = {
 
 _PATCHED = "_sb3_ersac_patched"
 
+# What the hooks below patch in rl-zoo3: module -> the names they use there (listed in docs/rl-zoo3.md).
+# tests/test_zoo.py fails in one sentence if a new rl-zoo3 moves one of them.
+TESTED_RL_ZOO3 = "2.9.2"
+RL_ZOO3_PATCHED: dict[str, tuple[str, ...]] = {
+    "rl_zoo3.utils": ("ALGOS",),
+    "rl_zoo3.hyperparams_opt": ("HYPERPARAMS_SAMPLER", "HYPERPARAMS_CONVERTER"),
+    "rl_zoo3.exp_manager": ("ExperimentManager",),
+}
+# The arguments of ExperimentManager.__init__ that on_rl_zoo3_exp_manager reads or fills in.
+EXPERIMENT_MANAGER_ARGUMENTS = (
+    "algo",
+    "env_id",
+    "log_folder",
+    "config",
+    "optimize_hyperparameters",
+    "trial_id",
+    "storage",
+    "study_name",
+)
+
 
 def hyperparams_dir() -> Path:
-    """Folder of the packaged YAML configs (``ersac.yml``, ``sac.yml``, ``td3.yml``, ``ddpg.yml``, ...).
-
-    Inside an installed wheel: ``sb3_ersac/hyperparams/``. In a source checkout (editable install):
-    the repository's top-level ``hyperparams/``, the single source of both.
-    """
-    package = Path(__file__).resolve().parent.parent
-    for candidate in (package / "hyperparams", package.parent / "hyperparams"):
-        if (candidate / "ersac.yml").is_file():
-            return candidate
-    raise FileNotFoundError(f"sb3-ersac's hyperparams folder is missing (looked in {package} and {package.parent}).")
+    """Folder of the packaged YAML configs (``ersac.yml``, ``sac.yml``, ``td3.yml``, ``ddpg.yml``, ``emac.yml``):
+    ``sb3_ersac/hyperparams/``, package data of a wheel and the one copy to edit in a checkout."""
+    folder = Path(__file__).resolve().parent.parent / "hyperparams"
+    if not (folder / "ersac.yml").is_file():
+        raise FileNotFoundError(f"sb3-ersac's hyperparams folder {folder} has no ersac.yml: reinstall sb3-ersac.")
+    return folder
 
 
 def hyperparams_path(algo: str) -> Path:
