@@ -154,12 +154,13 @@ def _float64_shortlist(
             score.masked_fill_(exclusion.mask(slots), math.inf)
         top = th.topk(score, min(n_keep, slots.numel()), dim=1, largest=False)
         found = slots[top.indices]
-        if best_score is None:
+        if best_score is None or best_index is None:
             best_score, best_index = top.values, found
         else:
             merged = th.topk(th.cat([best_score, top.values], 1), n_keep, dim=1, largest=False)
             best_index = th.gather(th.cat([best_index, found], 1), 1, merged.indices)
             best_score = merged.values
+    assert best_index is not None and best_score is not None  # the caller passes candidates
     return best_index.masked_fill(th.isinf(best_score), -1)
 
 
@@ -221,7 +222,7 @@ class CellIndex:
         ``[0, n_keys)`` now hold data. Each slot goes into its nearest cell, all in one pass."""
         self.n_keys = n_keys
         self.indexed[slots] = True
-        if not self.active:
+        if self.centres is None:
             if n_keys >= self.min_keys:
                 self.fit()
             return
@@ -305,6 +306,7 @@ class CellIndex:
     # ---------------------------------------------------------------- queries
     def _lower_bounds(self, queries: th.Tensor) -> th.Tensor:
         """``(B, cells)``: no member of a cell is nearer to the query than this (``inf`` for empty cells)."""
+        assert self.centres is not None  # only searched through cells once they are fitted
         gap = th.cdist(queries, self.centres, compute_mode="donot_use_mm_for_euclid_dist") - self.radius
         lower = gap * (1 - _BOUND_SLACK) - _BOUND_SLACK * self.radius - 1e-6
         return lower.masked_fill(self.count == 0, math.inf)
@@ -400,9 +402,11 @@ class CellIndex:
         Without cells, every indexed key is read.
         """
         radius = self.ball_radius
+        if radius is None:
+            raise ValueError("CellIndex.within needs the ball radii: build the index with ball_radius=...")
         device = self.keys.device
         found: list[tuple[th.Tensor, th.Tensor]] = []
-        if self.active:
+        if self.centres is not None:
             for start in range(0, queries.shape[0], 64):  # bounds the (query, member) pairs
                 block = queries[start : start + 64]
                 to_cells = th.cdist(block, self.centres, compute_mode="donot_use_mm_for_euclid_dist")

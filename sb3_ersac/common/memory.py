@@ -106,16 +106,15 @@ class EpisodicMemory:
         self.state_action_projection = (th.randn(obs_dim + action_dim, key_dim, generator=generator) * std).to(self.device)
 
         shape = (capacity, n_columns)
-        kw = {"device": self.device}
-        self.observations = th.zeros(*shape, obs_dim, **kw)
-        self.actions = th.zeros(*shape, action_dim, **kw)
-        self.rewards = th.zeros(shape, **kw)
-        self.episode = th.full(shape, -1, dtype=th.long, **kw)  # -1: never written
-        self.step = th.zeros(shape, dtype=th.long, **kw)
+        self.observations = th.zeros(*shape, obs_dim, device=self.device)
+        self.actions = th.zeros(*shape, action_dim, device=self.device)
+        self.rewards = th.zeros(shape, device=self.device)
+        self.episode = th.full(shape, -1, dtype=th.long, device=self.device)  # -1: never written
+        self.step = th.zeros(shape, dtype=th.long, device=self.device)
         # Discounted return of the episode from this step on; NaN until the episode ends.
-        self.episode_return = th.full(shape, float("nan"), **kw)
-        self.state_keys = th.zeros(*shape, key_dim, **kw)
-        self.state_action_keys = th.zeros(*shape, key_dim, **kw)
+        self.episode_return = th.full(shape, float("nan"), device=self.device)
+        self.state_keys = th.zeros(*shape, key_dim, device=self.device)
+        self.state_action_keys = th.zeros(*shape, key_dim, device=self.device)
         self.n_rows_written = 0  # rows [0, n_rows_written) hold data: the ring fills in order
 
         # Per slot, its nearest slots under the sampling exclusions (own slot and own episode's
@@ -125,9 +124,9 @@ class EpisodicMemory:
         self.n_neighbors = n_neighbors
         self.cached_keys = tuple(cached_keys)
         n_slots, length = capacity * n_columns, n_neighbors + _CACHE_SLACK
-        self.cache_index = {key: th.full((n_slots, length), -1, dtype=th.long, **kw) for key in self.cached_keys}
-        self.cache_distance = {key: th.full((n_slots, length), math.inf, **kw) for key in self.cached_keys}
-        self.cache_bound = {key: th.full((n_slots,), math.inf, **kw) for key in self.cached_keys}
+        self.cache_index = {key: th.full((n_slots, length), -1, dtype=th.long, device=self.device) for key in self.cached_keys}
+        self.cache_distance = {key: th.full((n_slots, length), math.inf, device=self.device) for key in self.cached_keys}
+        self.cache_bound = {key: th.full((n_slots,), math.inf, device=self.device) for key in self.cached_keys}
         # The search index of each cached key; its balls are the lists' bounds (which lists a new key enters).
         index_kwargs = {"seed": int(seed), **(index_kwargs or {})}
         self.indexes = {
@@ -245,7 +244,7 @@ class EpisodicMemory:
         by brute force over every stored key (the reference the index is tested against).
         """
         exclusion = None
-        if exclude_episode is not None:
+        if exclude_episode is not None and exclude_from_step is not None:
             exclusion = Exclusion(self.episode.view(-1), self.step.view(-1), exclude_episode, exclude_from_step)
         if key in self.indexes:
             index, distance = self.indexes[key].search(queries, k, exclusion)
@@ -348,7 +347,7 @@ class EpisodicMemory:
         gone = th.zeros_like(self._stale)
         gone[overwritten] = True
         self._stale[new] = False
-        episode, step = self.slot_meta(new)
+        episode = self.slot_meta(new)[0]
         for key in self.cached_keys:
             # no ball until the slot's own list is searched, so no cell's reach grows from an old bound
             self.cache_bound[key][new] = 0.0
@@ -487,7 +486,7 @@ class EpisodicMemory:
         episode = self.episode.view(-1)[flat]
         step = self.step.view(-1)[flat]
         mask = neighbors.valid.unsqueeze(-1) & (episode == episode[..., :1]) & (step == step[..., :1] + offsets)
-        if cut_episode is not None:
+        if cut_episode is not None and cut_from_step is not None:
             future = (episode == cut_episode.view(-1, 1, 1)) & (step >= cut_from_step.view(-1, 1, 1))
             mask = mask & ~future
         mask = th.cumprod(mask.to(th.uint8), dim=-1).bool()  # once cut, stays cut

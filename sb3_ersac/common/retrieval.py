@@ -10,13 +10,14 @@ Plain torch and NumPy: no Stable-Baselines3 import except the ``VecNormalize`` t
 from __future__ import annotations
 
 import math
+from typing import cast
 
 import numpy as np
 import torch as th
 from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_ersac.common.checks import check_number, check_positive_int
-from sb3_ersac.common.memory import WEIGHTINGS, EpisodicMemory, Neighbors, neighbor_weights
+from sb3_ersac.common.memory import WEIGHTINGS, EpisodicMemory, KeyName, Neighbors, neighbor_weights
 from sb3_ersac.common.past_block import PastBlockLayout
 
 REWARD_KEYS = ("state_action", "state")
@@ -100,12 +101,12 @@ class EpisodicRetrieval:
         check_number("eta", eta)
         if seed is None:
             seed = int(np.random.default_rng().integers(2**31))
-        cached_keys: set[str] = set()
+        cached_keys: set[KeyName] = set()
         if use_neighbor_cache:
             if use_past_state:
                 cached_keys.add("state")
             if eta != 0:
-                cached_keys.add(reward_key)
+                cached_keys.add(cast(KeyName, reward_key))
         memory = EpisodicMemory(
             capacity, n_envs, obs_dim, action_dim, key_dim, gamma, seed, device, int(n_neighbors),
             tuple(sorted(cached_keys)),
@@ -124,6 +125,7 @@ class EpisodicRetrieval:
         """``s^e = [s ; s^p]``: the neighbours' trajectories, cut where the query's episode reaches ``from_step``."""
         trajectories = self.memory.trajectories(neighbors, self.trajectory_length, episode, from_step)
         weights = neighbor_weights(neighbors.distance, neighbors.valid, self.neighbor_weighting, self.temperature)
+        assert trajectories.observations is not None and trajectories.actions is not None  # with_states
         steps = th.cat([trajectories.observations, trajectories.actions], dim=-1)
         return self.layout.pack(observations, steps, trajectories.mask, weights)
 
@@ -140,17 +142,18 @@ class EpisodicRetrieval:
         if self.reward_key == "state" and state_neighbors is not None:
             neighbors = state_neighbors
         else:
-            neighbors = memory.slot_neighbors(slots, self.reward_key)
-        if self.return_horizon == "episode":
+            neighbors = memory.slot_neighbors(slots, cast(KeyName, self.reward_key))
+        horizon = self.return_horizon
+        if isinstance(horizon, str):  # "episode"
             returns, valid = memory.stored_returns(neighbors)
             returns = scale_returns_like_rewards(returns, env)
         else:
-            trajectories = memory.trajectories(neighbors, self.return_horizon, episode, step, with_states=False)
+            trajectories = memory.trajectories(neighbors, horizon, episode, step, with_states=False)
             if env is not None and env.norm_reward:
                 # Normalise each neighbour reward as SB3 normalises the sampled ones.
                 normalized = env.normalize_reward(trajectories.rewards.cpu().numpy())
                 trajectories.rewards = th.as_tensor(normalized, dtype=th.float32, device=memory.device)
-            returns, valid = memory.discounted_returns(trajectories, self.return_horizon)
+            returns, valid = memory.discounted_returns(trajectories, horizon)
         weights = neighbor_weights(neighbors.distance, valid, self.neighbor_weighting, self.temperature)
         return (weights * returns).sum(dim=1), neighbors
 
