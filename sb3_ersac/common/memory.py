@@ -249,8 +249,7 @@ class EpisodicMemory:
         if key in self.indexes:
             index, distance = self.indexes[key].search(queries, k, exclusion)
             if self._pending.numel():
-                pending = k_nearest(self._key_table(key), queries, self._pending, k, exclusion)
-                index, distance = _first_k(th.cat([index, pending[0]], 1), th.cat([distance, pending[1]], 1), k)
+                self._merge_pending(key, queries, index, distance, exclude_episode, exclude_from_step)
         else:
             every = th.arange(self.n_slots, device=self.device)
             index, distance = k_nearest(self._key_table(key), queries, every, k, exclusion)
@@ -274,10 +273,9 @@ class EpisodicMemory:
         gone = (index >= 0) & self._stale[index.clamp_min(0)]
         index, distance = index.masked_fill(gone, -1), distance.masked_fill(gone, math.inf)
         left = (index >= 0).sum(1)
-        exclusion = Exclusion(self.episode.view(-1), self.step.view(-1), episode, step)
+        index, distance = _first_k(index, distance, k)
         queries = self._key_table(key)[slots]
-        pending = k_nearest(self._key_table(key), queries, self._pending, k, exclusion)
-        index, distance = _first_k(th.cat([index, pending[0]], 1), th.cat([distance, pending[1]], 1), k)
+        self._merge_pending(key, queries, index, distance, episode, step)
         # A slot written since has no list yet; a list left with fewer than K (and not every eligible
         # slot) may miss one: search those afresh.
         again = th.nonzero(self._stale[slots] | ((left < k) & th.isfinite(self.cache_bound[key][slots]))).flatten()
@@ -315,6 +313,37 @@ class EpisodicMemory:
             neighbors.distance[missing] = searched.distance
             neighbors.valid[missing] = searched.valid
         return neighbors
+
+    def _merge_pending(
+        self,
+        key: KeyName,
+        queries: th.Tensor,
+        index: th.Tensor,
+        distance: th.Tensor,
+        episode: th.Tensor | None,
+        from_step: th.Tensor | None,
+    ) -> None:
+        """Merge the pending slots into sorted K-nearest lists of ``queries`` (in place) that do not hold them.
+
+        Only a pending slot at most as far as a row's K-th can change that row; those rows take their
+        nearest few pending slots and are sorted again (distances by the one exact formula)."""
+        pending = self._pending
+        # |q - k| as knn.exact_distance computes it, broadcast rather than gathered per query
+        pending_distance = (self._key_table(key)[pending].unsqueeze(0) - queries.unsqueeze(1)).norm(dim=-1)
+        if episode is not None and from_step is not None:
+            pending_episode, pending_step = self.slot_meta(pending)
+            own = pending_episode.unsqueeze(0) == episode.unsqueeze(1)
+            pending_distance.masked_fill_(own & (pending_step.unsqueeze(0) >= from_step.unsqueeze(1)), math.inf)
+        k = index.shape[1]
+        near = pending_distance <= distance[:, k - 1 :]
+        near &= th.isfinite(pending_distance)
+        rows = th.nonzero(near.any(1)).flatten()
+        if not rows.numel():
+            return
+        top = th.topk(pending_distance[rows], int(near[rows].sum(1).max()), dim=1, largest=False)
+        found = pending[top.indices].masked_fill(th.isinf(top.values), -1)
+        merged_index, merged_distance = _first_k(th.cat([index[rows], found], 1), th.cat([distance[rows], top.values], 1), k)
+        index[rows], distance[rows] = merged_index, merged_distance
 
     # ------------------------------------------------------- upkeep of the lists
     def _hold_back(self, written: th.Tensor) -> None:
