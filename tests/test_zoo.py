@@ -170,10 +170,14 @@ def test_experiment_manager_defaults_only_for_our_algorithms(tmp_path):
     assert manager("sac").config == str(rl_zoo3_dir / "hyperparams" / "sac.yml")  # stock default untouched
     tuned = manager("ersac", optimize_hyperparameters=True)
     assert tuned.storage == f"sqlite:///{(tmp_path / 'logs' / 'ersac' / 'optuna.db').resolve()}"
-    assert tuned.study_name == "ersac_Pendulum-v1"
+    assert tuned.study_name == "ersac_Pendulum-v1_nconfig_eval1x5"  # n_timesteps 0: the config's budget
     mine = manager("ersac", optimize_hyperparameters=True, storage="postgresql://host/db", study_name="s")
     assert (mine.storage, mine.study_name) == ("postgresql://host/db", "s")
-    assert manager("ersac", trial_id=3).storage == tuned.storage  # --trial-id reads the same default study
+    with pytest.raises(ValueError, match="holds no -optimize study of ersac on Pendulum-v1"):
+        manager("ersac", trial_id=3)
+    optuna.create_study(storage=tuned.storage, study_name=tuned.study_name)
+    trained = manager("ersac", trial_id=3)  # --trial-id reads the one default study, whatever its budget
+    assert (trained.storage, trained.study_name) == (tuned.storage, tuned.study_name)
     stock = manager("sac", optimize_hyperparameters=True)
     assert (stock.storage, stock.study_name) == (None, None)
 
@@ -238,10 +242,38 @@ OPTIMIZE = ["-m", "rl_zoo3.train", "--algo", "ersac", "--env", "Pendulum-v1", "-
 OPTIMIZE += ["--no-optim-plots", "--n-startup-trials", "5", "-params", "learning_starts:190", *THREADS]
 
 
+def test_the_default_study_name_holds_the_tuning_budget(tmp_path):
+    """Defect: -optimize with another -n or -params went on with the same study, comparing unlike trials."""
+    from rl_zoo3.exp_manager import ExperimentManager
+
+    register()
+
+    def name(**kwargs):
+        args = argparse.Namespace()
+        manager = ExperimentManager(args, "ersac", "Pendulum-v1", str(tmp_path), optimize_hyperparameters=True, **kwargs)
+        return manager.study_name
+
+    base = name(n_timesteps=2000, n_evaluations=2, n_eval_episodes=3)
+    assert base == "ersac_Pendulum-v1_n2000_eval2x3"
+    assert name(n_timesteps=4000, n_evaluations=2, n_eval_episodes=3) != base
+    assert name(n_timesteps=2000, n_evaluations=4, n_eval_episodes=3) != base
+    with_params = name(n_timesteps=2000, n_evaluations=2, n_eval_episodes=3, hyperparams={"learning_starts": 100})
+    assert with_params.startswith(base + "_params") and with_params != name(
+        n_timesteps=2000, n_evaluations=2, n_eval_episodes=3, hyperparams={"learning_starts": 200}
+    )
+    storage = f"sqlite:///{tmp_path / 'two.db'}"
+    for study in (base, with_params):
+        optuna.create_study(storage=storage, study_name=study)
+    with pytest.raises(ValueError, match="several -optimize studies of ersac on Pendulum-v1"):
+        ExperimentManager(argparse.Namespace(), "ersac", "Pendulum-v1", str(tmp_path), storage=storage, trial_id=0)
+
+
 def test_optimize_two_trials_in_the_default_sqlite_study(installed, tmp_path):
     python([*OPTIMIZE, "--n-trials", "2", "--seed", "0"], tmp_path)
     storage = f"sqlite:///{tmp_path / 'logs' / 'ersac' / 'optuna.db'}"
-    trials = optuna.load_study(study_name="ersac_Pendulum-v1", storage=storage).trials
+    (study,) = optuna.get_all_study_names(storage)
+    assert study.startswith("ersac_Pendulum-v1_n200_eval")
+    trials = optuna.load_study(study_name=study, storage=storage).trials
     assert len(trials) == 2 and all(trial.state.is_finished() for trial in trials)
     for trial in trials:
         assert {"eta", "n_neighbors", "trajectory_length", "key_dim", "learning_rate", "batch_size_pow"} <= set(trial.params)

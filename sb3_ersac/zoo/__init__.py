@@ -12,8 +12,10 @@ What changes in rl-zoo3, and only for sb3-ersac's algorithms:
 - their optuna samplers and converters (:mod:`sb3_ersac.zoo.hyperparams_opt`);
 - ``ExperimentManager``: with no ``--conf-file`` their config is sb3-ersac's packaged
   ``hyperparams/<algo>.yml``; with ``-optimize`` (or ``--trial-id``) and no ``--storage`` the study lives
-  in a local SQLite file, ``<log-folder>/<algo>/optuna.db``, named ``<algo>_<env>`` unless
-  ``--study-name`` is given.
+  in a local SQLite file, ``<log-folder>/<algo>/optuna.db``, named after the algorithm, the env and
+  the tuning budget (``<algo>_<env>_n<steps>_eval<n>x<episodes>``, plus a hash of ``-params``), so
+  trials trained with different budgets never share a study, unless ``--study-name`` is given;
+  ``--trial-id`` reads the one such study of its algorithm and env.
 
 A ``--conf-file``, ``--storage`` or ``--study-name`` given by the user always wins; stock algorithms
 (``sac``, ``td3``, ...) behave exactly as without sb3-ersac.
@@ -24,6 +26,7 @@ This module imports nothing heavy at import time: rl-zoo3 calls into it while it
 from __future__ import annotations
 
 import functools
+import hashlib
 import importlib
 import importlib.util
 import inspect
@@ -73,6 +76,10 @@ EXPERIMENT_MANAGER_ARGUMENTS = (
     "trial_id",
     "storage",
     "study_name",
+    "n_timesteps",
+    "n_evaluations",
+    "n_eval_episodes",
+    "hyperparams",
 )
 
 
@@ -117,6 +124,46 @@ def default_storage(log_folder: str, algo: str) -> str:
     return f"sqlite:///{folder / 'optuna.db'}"
 
 
+def tuning_study_name(
+    algo: str,
+    env_id: str,
+    n_timesteps: int | None,
+    n_evaluations: int | None,
+    n_eval_episodes: int | None,
+    hyperparams: dict | None,
+) -> str:
+    """The default ``-optimize`` study: one per budget, so trials trained with different budgets (``-n``,
+    ``--n-evaluations``, ``--eval-episodes``, ``-params``) are never compared. A budget left to rl-zoo3
+    (``n_timesteps <= 0``: the config's; ``None``: rl-zoo3's default) is named ``config`` / ``auto``."""
+    steps = str(n_timesteps) if n_timesteps and n_timesteps > 0 else "config"
+    evaluations = "auto" if n_evaluations is None else str(n_evaluations)
+    episodes = "auto" if n_eval_episodes is None else str(n_eval_episodes)
+    name = f"{algo}_{env_id}_n{steps}_eval{evaluations}x{episodes}"
+    if hyperparams:
+        name += "_params" + hashlib.sha1(repr(sorted(hyperparams.items())).encode()).hexdigest()[:8]
+    return name
+
+
+def find_tuning_study(storage: str, algo: str, env_id: str) -> str:
+    """The default study that ``--trial-id`` reads: the one ``-optimize`` study of ``algo`` on ``env_id`` in
+    ``storage``; a clear error where there is none or several."""
+    import optuna
+
+    prefix = f"{algo}_{env_id}"
+    names = [name for name in optuna.get_all_study_names(storage) if name == prefix or name.startswith(prefix + "_n")]
+    if len(names) == 1:
+        return names[0]
+    if not names:
+        raise ValueError(
+            f"--trial-id: {storage} holds no -optimize study of {algo} on {env_id}; run -optimize first, or pass"
+            " --storage and --study-name of the study to read."
+        )
+    raise ValueError(
+        f"--trial-id: {storage} holds several -optimize studies of {algo} on {env_id} ({', '.join(sorted(names))}),"
+        " one per tuning budget; pass --study-name to say which."
+    )
+
+
 # --------------------------------------------------------------------------- hooks, one per rl-zoo3 module
 def on_rl_zoo3_utils(module: ModuleType) -> None:
     """Add sb3-ersac's algorithms to ``rl_zoo3.utils.ALGOS`` (the dict ``--algo`` is checked against)."""
@@ -150,12 +197,23 @@ def on_rl_zoo3_exp_manager(module: ModuleType) -> None:
             if arguments.get("config") is None:
                 arguments["config"] = str(hyperparams_path(algo))
             # -optimize, or training with the parameters of a trial (--trial-id) of the default study
-            if arguments.get("optimize_hyperparameters", False) or arguments.get("trial_id") is not None:
+            optimize = arguments.get("optimize_hyperparameters", False)
+            if optimize or arguments.get("trial_id") is not None:
                 env_id = str(arguments.get("env_id"))
                 if arguments.get("storage") is None:
                     arguments["storage"] = default_storage(arguments.get("log_folder") or "logs", algo)
-                if arguments.get("study_name") is None:
-                    arguments["study_name"] = f"{algo}_{env_id}"
+                if arguments.get("study_name") is None and optimize:
+                    defaults = signature.parameters
+                    arguments["study_name"] = tuning_study_name(
+                        algo,
+                        env_id,
+                        arguments.get("n_timesteps", defaults["n_timesteps"].default),
+                        arguments.get("n_evaluations", defaults["n_evaluations"].default),
+                        arguments.get("n_eval_episodes", defaults["n_eval_episodes"].default),
+                        arguments.get("hyperparams"),
+                    )
+                elif arguments.get("study_name") is None:
+                    arguments["study_name"] = find_tuning_study(arguments["storage"], algo, env_id)
         original(*bound.args, **bound.kwargs)
 
     setattr(__init__, _PATCHED, True)
