@@ -118,6 +118,17 @@ def test_finished_runs_with_other_settings_are_refused(tiny_study):
         run_study(other, study, workers=1, extra_params=PARAMS)
 
 
+def test_finished_runs_with_other_params_are_refused(tiny_study):
+    """Defect: a resume with other --params silently reused the runs trained with the old ones."""
+    study, specs = tiny_study
+    td3 = [spec for spec in specs if spec.variant == "td3"]
+    asked = ["learning_starts:1", "buffer_size:2000"]
+    with pytest.raises(ValueError, match=r"--params learning_starts:100 buffer_size:2000 \(asked: learning_starts:1 "):
+        run_study(td3, study, workers=1, extra_params=asked)
+    with pytest.raises(ValueError, match=r"\(asked: \(none\)\)"):
+        run_study(td3, study, workers=1, extra_params=[])
+
+
 def test_a_run_killed_half_way_is_redone(tmp_path):
     command = [sys.executable, "-m", "sb3_ersac.study", "run", "--algos", "sac", "--envs", "Pendulum-v1", "--seeds", "0"]
     command += ["-n", "1500", "--eval-freq", "500", "--eval-episodes", "1", "--bias-freq", "1500", "--workers", "1"]

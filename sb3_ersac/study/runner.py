@@ -303,14 +303,29 @@ def _die_with_parent() -> None:
 RUN_SETTINGS = ("n_timesteps", "eval_freq", "eval_episodes", "bias_freq")
 
 
-def check_same_settings(spec: RunSpec, study_dir: Path) -> None:
-    """Refuse to count a finished run that was trained with other settings than the ones asked for."""
+# -params entries that the study itself sets (train_command); the rest came from the user's --params.
+_STUDY_PARAMS = ("callback:", "eta:", "env_wrapper:")
+
+
+def recorded_extra_params(info: dict) -> list[str]:
+    """The ``--params`` a finished run was trained with, read back from the command in its ``run.json``."""
+    command = list(info.get("command", []))
+    given = command[command.index("-params") + 1 :] if "-params" in command else []
+    return [param for param in given if not param.startswith(_STUDY_PARAMS)]
+
+
+def check_same_settings(spec: RunSpec, study_dir: Path, extra_params: Sequence[str] = ()) -> None:
+    """Refuse to count a finished run that was trained with other settings than the ones asked for,
+    ``--params`` included."""
     recorded = read_run_info(spec, study_dir)
     differ = [
         f"{name}={recorded.get(name)} (asked: {getattr(spec, name)})"
         for name in RUN_SETTINGS
         if recorded.get(name) != getattr(spec, name)
     ]
+    trained_params = recorded_extra_params(recorded)
+    if sorted(trained_params) != sorted(extra_params):
+        differ.append(f"--params {' '.join(trained_params) or '(none)'} (asked: {' '.join(extra_params) or '(none)'})")
     if differ:
         raise ValueError(
             f"{spec.label} in {study_dir} was trained with {', '.join(differ)}: resume this study with the settings "
@@ -454,7 +469,7 @@ def run_study(
         scheduler = _Scheduler(specs, study_dir, workers, extra_params)
         for spec in specs:
             if spec not in scheduler.todo:
-                check_same_settings(spec, study_dir)
+                check_same_settings(spec, study_dir, extra_params)
         print(
             f"study {study_dir}: {len(specs)} runs, {len(specs) - len(scheduler.todo)} already finished, "
             f"{len(scheduler.todo)} to train, {workers} workers",
