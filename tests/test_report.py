@@ -92,6 +92,7 @@ def test_every_expected_file_is_written(study):
         "runs.csv",
         "summary.md",
         "table_curve_mean.md",
+        "table_final.md",
     }
     for env in ENVS:
         expected |= {f"curves_{env}.png", f"curves_{env}.csv", f"qbias_{env}.png"}
@@ -113,18 +114,23 @@ def test_table_numbers_equal_numpy_on_the_npz_files(study):
     # Main variants only (ersac, sac-rscale), in MAIN_VARIANTS order; the eta ablation is not a column.
     assert [(row["env"], row["variant"]) for row in rows] == EXPECTED_CELLS
     table = (out / "table.md").read_text()
+    final = (out / "table_final.md").read_text()
     for row in rows:
         seeds = [int(seed) for seed in row["seeds"].split()]
         scores = np.array([best(results[row["env"], row["variant"], seed]) for seed in seeds])
         assert seeds == ([0, 1, 2] if row["variant"] == "ersac" else [0, 1])
         assert int(row["n_seeds"]) == len(seeds) and row["n_timesteps"] == "2000"
         np.testing.assert_allclose([float(value) for value in row["values"].split()], scores)
-        np.testing.assert_allclose([float(row["mean"]), float(row["std"])], [scores.mean(), scores.std()])
+        np.testing.assert_allclose([float(row["mean"]), float(row["std"])], [scores.mean(), scores.std(ddof=1)])
         curve_means = np.array([results[row["env"], row["variant"], seed].mean() for seed in seeds])
         np.testing.assert_allclose(
-            [float(row["curve_mean"]), float(row["curve_std"])], [curve_means.mean(), curve_means.std()]
+            [float(row["curve_mean"]), float(row["curve_std"])], [curve_means.mean(), curve_means.std(ddof=1)]
         )
-        assert f"{scores.mean():.1f} ± {scores.std():.1f} ({len(seeds)} seeds, 2k steps)" in table
+        assert f"{scores.mean():.1f} ± {scores.std(ddof=1):.1f} ({len(seeds)} seeds, 2k steps)" in table
+        # final performance: the mean over the last 10 evaluations of each run, then over seeds
+        finals = np.array([results[row["env"], row["variant"], seed].mean(axis=1)[-10:].mean() for seed in seeds])
+        np.testing.assert_allclose([float(row["final_mean"]), float(row["final_std"])], [finals.mean(), finals.std(ddof=1)])
+        assert f"{finals.mean():.1f} ± {finals.std(ddof=1):.1f} ({len(seeds)} seeds, 2k steps)" in final
     assert table.splitlines()[0] == "| Task | ersac | sac-rscale |"
 
 
@@ -204,7 +210,7 @@ def test_curves_are_mean_and_std_over_seeds(study):
         curves = np.stack([results[env, "ersac", seed].mean(axis=1) for seed in (0, 1, 2)])
         assert [int(row["timestep"]) for row in rows] == TIMESTEPS.tolist()
         np.testing.assert_allclose([float(row["mean"]) for row in rows], curves.mean(axis=0))
-        np.testing.assert_allclose([float(row["std"]) for row in rows], curves.std(axis=0))
+        np.testing.assert_allclose([float(row["std"]) for row in rows], curves.std(axis=0, ddof=1))
         assert {row["n_seeds"] for row in rows} == {"3"}
 
 
@@ -217,13 +223,14 @@ def test_qbias_skips_variants_without_bias_rows(study):
     assert logs[0][0].tolist() == TIMESTEPS.tolist()  # the rows with empty bias cells are dropped
     pendulum = [row for row in rows if row["env"] == "Pendulum-v1"]
     np.testing.assert_allclose([float(row["bias_mean"]) for row in pendulum], np.mean([log[1] for log in logs], axis=0))
-    np.testing.assert_allclose([float(row["normalized_std"]) for row in pendulum], np.std([log[2] for log in logs], axis=0))
+    normalized_std = np.std([log[2] for log in logs], axis=0, ddof=1)
+    np.testing.assert_allclose([float(row["normalized_std"]) for row in pendulum], normalized_std)
     # the final-bias table: the last measurement, over the same seeds; "–" for the variant without bias logs
     final = (out / "qbias_final.md").read_text().splitlines()
     last = np.array([log[1][-1] for log in logs])
     normalized = np.mean([log[2][-1] for log in logs])
     assert final[0] == "| Task | ersac | sac-rscale |"
-    assert f"| Pendulum-v1 | {last.mean():+.1f} ± {last.std():.1f} ({normalized:+.2f}) at 2k | – |" in final
+    assert f"| Pendulum-v1 | {last.mean():+.1f} ± {last.std(ddof=1):.1f} ({normalized:+.2f}) at 2k | – |" in final
 
 
 def test_eta_ablation_uses_only_the_seeds_the_ablation_has(study):
@@ -234,9 +241,9 @@ def test_eta_ablation_uses_only_the_seeds_the_ablation_has(study):
         scores = [best(results["Pendulum-v1", variant, seed]) for seed in (0, 1)]  # not ersac's seed 2
         curve_means = [results["Pendulum-v1", variant, seed].mean() for seed in (0, 1)]
         assert row["seeds"] == "0 1" and row["n_seeds"] == "2"
-        np.testing.assert_allclose([float(row["mean"]), float(row["std"])], [np.mean(scores), np.std(scores)])
+        np.testing.assert_allclose([float(row["mean"]), float(row["std"])], [np.mean(scores), np.std(scores, ddof=1)])
         np.testing.assert_allclose(
-            [float(row["curve_mean"]), float(row["curve_std"])], [np.mean(curve_means), np.std(curve_means)]
+            [float(row["curve_mean"]), float(row["curve_std"])], [np.mean(curve_means), np.std(curve_means, ddof=1)]
         )
     table = (out / "eta_ablation.md").read_text().splitlines()
     assert table[0] == "| Task (seeds) | eta 0.1 | eta 0.25 |"
@@ -292,7 +299,7 @@ def test_matched_seeds_compares_each_task_on_the_seeds_every_variant_has(study, 
     assert {row["seeds"] for row in rows} == {"0 1"}  # ersac's seed 2 has no sac-rscale run
     for row in rows:
         scores = [best(results[row["env"], row["variant"], seed]) for seed in (0, 1)]
-        np.testing.assert_allclose([float(row["mean"]), float(row["std"])], [np.mean(scores), np.std(scores)])
+        np.testing.assert_allclose([float(row["mean"]), float(row["std"])], [np.mean(scores), np.std(scores, ddof=1)])
     assert {int(row["seed"]) for row in read_csv(tmp_path / "runs.csv")} == {0, 1, 2}
     summary = (tmp_path / "summary.md").read_text()
     assert "Left out of the tables and figures" in summary

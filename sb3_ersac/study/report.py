@@ -25,6 +25,8 @@ from sb3_ersac.common.callbacks import read_csv_log
 
 # Table 1's columns, in this order; the other variants (ablations) only appear in their own figures.
 MAIN_VARIANTS = ("ersac", "sac", "sac-rscale", "td3", "ddpg", "emac")
+# Final performance is the mean over this many last evaluations (DESIGN.md section 8).
+FINAL_EVALUATIONS = 10
 
 
 @dataclass
@@ -107,9 +109,22 @@ class StudyRun:
         return self.evaluations.best_mean_reward
 
     @property
+    def final(self) -> float:
+        """Final performance (DESIGN.md section 8): the mean evaluation reward over the last 10 evaluations."""
+        return float(self.evaluations.mean_curve[-FINAL_EVALUATIONS:].mean())
+
+    @property
     def curve_mean(self) -> float:
         """Mean evaluation reward over the whole curve (the area under it): it also counts how soon a run got there."""
         return float(self.evaluations.mean_curve.mean())
+
+
+def sample_std(values: np.ndarray, axis: int = 0) -> np.ndarray:
+    """Sample standard deviation over seeds (ddof=1); 0 where there is a single seed (no spread to show)."""
+    values = np.asarray(values, dtype=float)
+    if values.shape[axis] < 2:
+        return np.zeros(np.delete(values.shape, axis)) if values.ndim > 1 else np.zeros(())
+    return values.std(axis=axis, ddof=1)
 
 
 def _float_or_none(value) -> float | None:
@@ -155,7 +170,8 @@ def _short_steps(n: int) -> str:
 
 
 def table_rows(runs: list[StudyRun], variants: list[str]) -> list[dict]:
-    """Table 1 in long format: one row per (env, variant) with runs, mean ± std (ddof=0) of the scores over seeds.
+    """Table 1 in long format: one row per (env, variant) with runs, mean ± sample std (ddof=1) over seeds of the final
+    performance (``final_``), the mean over the curve (``curve_``) and the best evaluation (no prefix: the paper's).
 
     ``n_timesteps`` is the step budget, or ``min-max`` when the runs of a cell had different ones."""
     rows = []
@@ -168,6 +184,7 @@ def table_rows(runs: list[StudyRun], variants: list[str]) -> list[dict]:
             # Where every run reaches the task's ceiling, the best score cannot rank them; the mean over the
             # whole evaluation curve (area under it) also counts how soon they got there.
             curve_means = np.array([run.curve_mean for run in cell])
+            finals = np.array([run.final for run in cell])
             steps = sorted({run.n_timesteps for run in cell})
             rows.append(
                 {
@@ -175,12 +192,14 @@ def table_rows(runs: list[StudyRun], variants: list[str]) -> list[dict]:
                     "variant": variant,
                     "n_seeds": len(cell),
                     "n_timesteps": str(steps[0]) if len(steps) == 1 else f"{steps[0]}-{steps[-1]}",
+                    "final_mean": float(finals.mean()),
+                    "final_std": float(sample_std(finals)),
                     "mean": float(scores.mean()),
-                    "std": float(scores.std()),
+                    "std": float(sample_std(scores)),
                     "seeds": " ".join(str(run.seed) for run in cell),
                     "values": " ".join(str(float(score)) for score in scores),
                     "curve_mean": float(curve_means.mean()),
-                    "curve_std": float(curve_means.std()),
+                    "curve_std": float(sample_std(curve_means)),
                 }
             )
     return rows
@@ -227,7 +246,8 @@ def _task_grid(
 
 
 def format_table(rows: list[dict], variants: list[str], statistic: str = "") -> str:
-    """Markdown of :func:`table_rows`: one row per task, one column per variant, ``–`` where no run finished.
+    """Markdown of :func:`table_rows`: one row per task, one column per variant, ``–`` where no run finished
+    (``statistic`` ``"final_"``: the final performance, the headline).
 
     ``statistic``: ``""`` for the best mean evaluation reward, ``"curve_"`` for the mean over the curve."""
 
@@ -333,7 +353,7 @@ def curve_rows(runs: list[StudyRun], variants: list[str], env: str) -> list[dict
         if not cell:
             continue
         timesteps, curves = _stack([(run.evaluations.timesteps, run.evaluations.mean_curve) for run in cell])
-        for timestep, mean, std in zip(timesteps, curves.mean(axis=0), curves.std(axis=0)):
+        for timestep, mean, std in zip(timesteps, curves.mean(axis=0), sample_std(curves, axis=0)):
             rows.append(dict(variant=variant, timestep=int(timestep), mean=float(mean), std=float(std), n_seeds=len(cell)))
     return rows
 
@@ -368,9 +388,9 @@ def qbias_rows(runs: list[StudyRun], variants: list[str]) -> list[dict]:
                         "variant": variant,
                         "timestep": int(timestep),
                         "bias_mean": float(bias[:, i].mean()),
-                        "bias_std": float(bias[:, i].std()),
+                        "bias_std": float(sample_std(bias[:, i])),
                         "normalized_mean": float(normalized[:, i].mean()),
-                        "normalized_std": float(normalized[:, i].std()),
+                        "normalized_std": float(sample_std(normalized[:, i])),
                         "n_seeds": len(logs),
                     }
                 )
@@ -417,10 +437,10 @@ def eta_ablation_rows(runs: list[StudyRun]) -> list[dict]:
                     "eta": eta,
                     "n_seeds": len(chosen),
                     "mean": float(scores.mean()),
-                    "std": float(scores.std()),
+                    "std": float(sample_std(scores)),
                     "seeds": " ".join(str(run.seed) for run in chosen),
                     "curve_mean": float(curve_means.mean()),
-                    "curve_std": float(curve_means.std()),
+                    "curve_std": float(sample_std(curve_means)),
                 }
             )
     return rows
@@ -584,14 +604,17 @@ def _write_summary(
     if left_out:
         named = ", ".join(f"{run.variant} {run.env} seed {run.seed}" for run in left_out)
         lines += [f"Left out of the tables and figures, as not every variant of their task has their seed: {named}.", ""]
-    lines += ["## Best mean evaluation reward (mean ± std over seeds)", "", (out_dir / "table.md").read_text(), ""]
-    lines += ["## Mean evaluation reward over the whole curve (mean ± std over seeds)", ""]
+    spread = "mean ± sample std over seeds, ddof=1"
+    lines += [f"## Final performance: mean evaluation reward over the last {FINAL_EVALUATIONS} evaluations ({spread})", ""]
+    lines += [(out_dir / "table_final.md").read_text(), ""]
+    lines += [f"## Mean evaluation reward over the whole curve, the area under it ({spread})", ""]
     lines += [(out_dir / "table_curve_mean.md").read_text(), ""]
+    lines += [f"## Best mean evaluation reward, the paper's metric ({spread})", "", (out_dir / "table.md").read_text(), ""]
     if out_dir / "qbias_final.md" in written:  # not a stale file of an earlier report
-        lines += ["## Q-value bias at the last measurement: Q - Monte-Carlo return, mean ± std over seeds", ""]
+        lines += [f"## Q-value bias at the last measurement: Q - Monte-Carlo return ({spread})", ""]
         lines += ["In brackets: normalised by max(|MC return|, 10).", "", (out_dir / "qbias_final.md").read_text(), ""]
     if out_dir / "eta_ablation.md" in written:
-        lines += ["## Eta ablation: best mean evaluation reward (mean ± std over the seeds every eta has)", ""]
+        lines += ["## Eta ablation: best mean evaluation reward (mean ± sample std over the seeds every eta has)", ""]
         lines += [(out_dir / "eta_ablation.md").read_text(), ""]
         lines += ["## Eta ablation: mean evaluation reward over the whole curve (same seeds)", ""]
         lines += [(out_dir / "eta_ablation_curve_mean.md").read_text(), ""]
@@ -659,9 +682,11 @@ def write_report(
 def _write_main(main: list[StudyRun], variants: list[str], aggregate: list[dict], out_dir: Path) -> list[Path]:
     """Table 1 (both statistics), the IQM figure, the curves per task and the Q bias of the main variants' runs."""
     rows = table_rows(main, variants)
+    (out_dir / "table_final.md").write_text(format_table(rows, variants, "final_"))
     (out_dir / "table.md").write_text(format_table(rows, variants))
     (out_dir / "table_curve_mean.md").write_text(format_table(rows, variants, "curve_"))
-    written = [out_dir / "table.md", out_dir / "table_curve_mean.md", _write_csv(out_dir / "table.csv", rows)]
+    written = [out_dir / "table_final.md", out_dir / "table.md", out_dir / "table_curve_mean.md"]
+    written.append(_write_csv(out_dir / "table.csv", rows))
     written += _write_aggregate(aggregate, out_dir)
     for env in _envs(main):
         written += _write_curves(curve_rows(main, variants, env), env, out_dir)
