@@ -236,12 +236,8 @@ class CellIndex:
         self.to_centre[slots] = to_centre
         self.radius.scatter_reduce_(0, cell, to_centre, reduce="amax")
         # each slot takes the next free place of its cell, in the order given
-        order = th.argsort(cell, stable=True)
         added = th.bincount(cell, minlength=self.count.numel())
-        first = th.cumsum(added, 0) - added
-        rank = th.empty_like(cell)
-        rank[order] = th.arange(cell.numel(), device=cell.device) - first[cell[order]]
-        position = self.count[cell] + rank
+        position = self.count[cell] + rank_in_group(cell, added)
         if int(position.max()) >= self.members.shape[1]:
             self._widen(int(position.max()) + 1)
         self.members[cell, position] = slots
@@ -277,10 +273,7 @@ class CellIndex:
         cell = _nearest_rows(keys, centres)
         count = th.bincount(cell, minlength=n_cells)
         width = 16 * math.ceil(1.25 * max(1, int(count.max())) / 16)  # room to grow before a widening
-        order = th.argsort(cell, stable=True)
-        start = th.cumsum(count, 0) - count
-        position = th.empty(n, dtype=th.long, device=device)
-        position[order] = th.arange(n, device=device) - start[cell[order]]
+        position = rank_in_group(cell, count)
         self.members = th.full((n_cells, width), -1, dtype=th.long, device=device)
         self.members[cell, position] = th.arange(n, device=device)
         self.count = count
@@ -425,6 +418,14 @@ class CellIndex:
         distance = exact_distance(self.keys, slots.unsqueeze(1), queries[rows])[:, 0]
         inside = distance <= radius[slots]
         return rows[inside], slots[inside], distance[inside]
+
+
+def rank_in_group(group: th.Tensor, count: th.Tensor) -> th.Tensor:
+    """Each element's place among the elements of its group, in the order given (``count``: elements per group)."""
+    order = th.argsort(group, stable=True)
+    rank = th.empty_like(group)
+    rank[order] = th.arange(group.numel(), device=group.device) - (th.cumsum(count, 0) - count)[group[order]]
+    return rank
 
 
 def _nearest_rows(points: th.Tensor, centres: th.Tensor) -> th.Tensor:

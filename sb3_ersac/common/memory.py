@@ -20,7 +20,7 @@ from typing import Literal
 
 import torch as th
 
-from sb3_ersac.common.knn import CellIndex, Exclusion, k_nearest, sort_neighbors
+from sb3_ersac.common.knn import CellIndex, Exclusion, k_nearest, rank_in_group, sort_neighbors
 
 WEIGHTINGS = ("softmin", "inverse", "uniform")
 KeyName = Literal["state", "state_action"]
@@ -480,10 +480,7 @@ class EpisodicMemory:
             return
         # one merge per list: its entries and every new slot that enters it, sorted, cut to length
         lists, at, count = th.unique(rows, return_inverse=True, return_counts=True)
-        order = th.argsort(at, stable=True)
-        first = th.cumsum(count, 0) - count
-        rank = th.empty_like(at)
-        rank[order] = th.arange(at.numel(), device=at.device) - first[at[order]]
+        rank = rank_in_group(at, count)
         length = index.shape[1]
         merged_index = th.full((lists.numel(), length + int(count.max())), -1, dtype=th.long, device=self.device)
         merged_distance = th.full(merged_index.shape, math.inf, device=self.device)
