@@ -73,16 +73,70 @@ def test_exact_critic_has_zero_bias():
     bias = measure_q_bias(model, env, n_states=20, max_steps_per_episode=5, seed=0)
     assert bias.n_episodes == 4 and len(bias.q_values) == 20  # 5 states from each 7-step episode
     np.testing.assert_allclose(bias.q_values, bias.mc_returns, atol=1e-5)
-    assert abs(bias.mean) < 1e-5 and abs(bias.normalized) < 1e-6
-    # and a critic that is off by +2 everywhere is measured as +2, normalised by max(|G|, 10)
+    assert abs(bias.mean) < 1e-5 and bias.reward_factor == 1.0
+    np.testing.assert_array_equal(bias.task_returns, bias.mc_returns)
+    # and a critic that is off by +2 everywhere is measured as +2
     model.critic = lambda obs, act: (ExactCountdownCritic(7, GAMMA)(obs, act)[0] + 2.0,)
     shifted = measure_q_bias(model, env, n_states=20, max_steps_per_episode=5, seed=0)
     assert shifted.mean == pytest.approx(2.0, abs=1e-5)
-    assert shifted.normalized == pytest.approx(0.2, abs=1e-5)
     # REDQ's: +2 over the mean |G| of the same states, and no spread since the offset is the same everywhere
     redq_mean, redq_std = shifted.redq_normalized
     assert redq_mean == pytest.approx(2.0 / np.abs(shifted.mc_returns).mean(), rel=1e-5)
     assert redq_std == pytest.approx(0.0, abs=1e-5)
+
+
+def test_min_episodes_extends_the_measurement():
+    env = CountdownEnv(length=7)
+    model = DDPG("MlpPolicy", env, gamma=GAMMA, seed=0)
+    bias = measure_q_bias(model, env, n_states=20, max_steps_per_episode=5, seed=0, min_episodes=6)
+    assert bias.n_episodes == 6 and len(bias.q_values) == 30
+
+
+def test_reward_scaled_critic_is_measured_in_its_own_units():
+    """The control's critic learns c r: its exact Q is c times the task's, and its bias is 0 in its own units."""
+    env = CountdownEnv(length=7)
+    model = TD3("MlpPolicy", env, gamma=GAMMA, seed=0)
+    scale = 1.7
+    model.critic = lambda obs, act: (scale * ExactCountdownCritic(7, GAMMA)(obs, act)[0],) * 2
+    bias = measure_q_bias(model, env, n_states=14, max_steps_per_episode=7, seed=0, reward_scale=scale)
+    task = np.concatenate([discounted_returns_to_go(np.ones(7), GAMMA)] * 2)
+    np.testing.assert_allclose(bias.task_returns, task)
+    np.testing.assert_allclose(bias.mc_returns, scale * task)
+    assert abs(bias.mean) < 1e-5 and abs(bias.task_units_mean) < 1e-5
+    assert bias.reward_factor == pytest.approx(scale)
+    with pytest.raises(ValueError, match="reward_scale must be a positive finite number"):
+        measure_q_bias(model, env, reward_scale=0.0)
+
+
+def test_ersac_return_is_that_of_its_expanded_reward():
+    """ERSAC's critic learns r^e = r + eta r^p: the measured return is that of r^e, r^p retrieved for the visited
+    pairs from the memory as it stands. On CountdownEnv (reward 1 every step) with reward_key "state" and K=1, the
+    nearest stored state of s_t = t/7 is step t of a stored episode (distance 0), whose 2-step return is 1 + gamma,
+    or 1 at the last step, where the trajectory ends with the episode."""
+    env = CountdownEnv(length=7)
+    eta = 0.5
+    model = ERSAC("MlpPolicy", env, gamma=GAMMA, eta=eta, n_neighbors=1, reward_key="state", ent_coef=0.0,
+                  learning_starts=10_000, buffer_size=1000, seed=0)  # fmt: skip
+    model.learn(70)  # ten stored episodes, no gradient step
+    bias = measure_q_bias(model, env, n_states=14, max_steps_per_episode=7, seed=0)
+    assert bias.n_episodes == 2
+    past_reward = np.array([1 + GAMMA] * 6 + [1.0])
+    expanded = 1.0 + eta * past_reward
+    np.testing.assert_allclose(bias.mc_returns, np.tile(discounted_returns_to_go(expanded, GAMMA), 2), rtol=1e-6)
+    np.testing.assert_allclose(bias.task_returns, np.tile(discounted_returns_to_go(np.ones(7), GAMMA), 2), rtol=1e-6)
+    assert bias.reward_factor == pytest.approx(expanded.mean(), rel=1e-6)
+
+
+def test_measuring_leaves_training_as_it_was():
+    """The policy's sampling during a measurement draws from a fork of torch's random state."""
+
+    def trained(callback):
+        model = SAC("MlpPolicy", "Pendulum-v1", learning_starts=50, buffer_size=2000, seed=0)
+        model.learn(200, callback=callback)
+        return th.nn.utils.parameters_to_vector(model.policy.parameters())
+
+    measured = trained(QBiasCallback(eval_freq=100, n_states=50, min_episodes=1))
+    assert th.equal(trained(None), measured)
 
 
 def test_twin_critics_use_the_minimum():
@@ -97,20 +151,34 @@ def test_twin_critics_use_the_minimum():
 def test_callback_logs_bias_to_the_csv(tmp_path, algo):
     kwargs = {"n_neighbors": 2} if algo is ERSAC else {}
     model = algo("MlpPolicy", "Pendulum-v1", learning_starts=50, buffer_size=2000, seed=0, **kwargs)
-    model.learn(300, callback=[CSVLogCallback(str(tmp_path)), QBiasCallback(eval_freq=150, n_states=200)])
+    measuring = QBiasCallback(eval_freq=150, n_states=200, min_episodes=2)
+    model.learn(300, callback=[CSVLogCallback(str(tmp_path)), measuring])
     with open(tmp_path / "progress.csv", newline="") as file:
         rows = [row for row in csv.DictReader(file) if row.get("bias/mean")]
     assert [int(row["time/total_timesteps"]) for row in rows] == [150, 300]
     for row in rows:
         q, mc, bias = float(row["bias/q_mean"]), float(row["bias/mc_return_mean"]), float(row["bias/mean"])
         assert bias == pytest.approx(q - mc, rel=1e-6, abs=1e-6)
-        assert int(row["bias/n_states"]) == 200 and int(row["bias/n_episodes"]) == 1  # Pendulum: 200-step episodes
+        assert int(row["bias/n_states"]) == 400 and int(row["bias/n_episodes"]) == 2  # Pendulum: 200-step episodes
+        factor, task = float(row["bias/reward_factor"]), float(row["bias/task_return_mean"])
+        assert float(row["bias/task_units_mean"]) == pytest.approx(q / factor - task, rel=1e-5, abs=1e-5)
+        assert factor > 1.0 if algo is ERSAC else factor == 1.0
         assert -200 * 16.3 <= mc <= 0 if algo in (TD3, EMAC) else np.isfinite(mc)
 
 
 def test_callback_refuses_bad_input():
     with pytest.raises(ValueError, match="positive integers"):
         QBiasCallback(eval_freq=0)
+    with pytest.raises(ValueError, match="must not exceed max_episodes"):
+        QBiasCallback(min_episodes=20, max_episodes=10)
+    with pytest.raises(ValueError, match="reward_scale must be a positive finite number"):
+        QBiasCallback(reward_scale=float("nan"))
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    normalized = SAC("MlpPolicy", VecNormalize(make_vec_env("Pendulum-v1")), learning_starts=10, buffer_size=100)
+    with pytest.raises(ValueError, match="without VecNormalize"):
+        normalized.learn(20, callback=QBiasCallback(eval_freq=10))
     from stable_baselines3 import PPO
 
     with pytest.raises(ValueError, match="SAC- and TD3-family"):

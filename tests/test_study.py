@@ -15,6 +15,7 @@ from stable_baselines3.common.env_util import make_vec_env
 pytest.importorskip("rl_zoo3")
 
 import sb3_ersac
+from sb3_ersac.common.callbacks import read_csv_log
 from sb3_ersac.study.__main__ import main
 from sb3_ersac.study.report import write_report
 from sb3_ersac.study.runner import _Lock, mean_reward_scale, parse_seeds, parse_variant, plan, run_study
@@ -82,6 +83,10 @@ def test_runs_finish_with_their_record(tiny_study):
     assert ersac["reward_scale"] > 1.0  # r^e = r + 0.5 r^p on Pendulum's negative rewards
     assert control["control_scale"] == ersac["reward_scale"]
     assert f"'scale': {ersac['reward_scale']!r}" in " ".join(control["command"])
+    # the control's Q bias is measured against the return of the reward its critic learns, c r
+    assert f"'reward_scale': {ersac['reward_scale']!r}" in " ".join(control["command"])
+    factors = read_csv_log(specs[1].folder(study) / "progress.csv", ("bias/reward_factor",))
+    assert [float(row["bias/reward_factor"]) for row in factors] == pytest.approx([ersac["reward_scale"]] * 2)
     for info in infos.values():
         assert info["versions"]["stable-baselines3"] and info["versions"]["torch"] and "cores" in info["machine"]
         # the children train with the sb3_ersac the tests import, and the record names it

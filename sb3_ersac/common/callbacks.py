@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import math
 import os
 from dataclasses import dataclass
 
@@ -18,7 +19,10 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import CSVOutputFormat
+from stable_baselines3.common.vec_env import unwrap_vec_normalize
 from stable_baselines3.td3 import TD3
+
+from sb3_ersac.common.retrieval import EpisodicRetrieval
 
 MAX_EPISODE_STEPS = 10_000
 
@@ -44,20 +48,26 @@ def soft_returns_to_go(rewards: np.ndarray, log_probs: np.ndarray, ent_coef: flo
 
 @dataclass
 class QBias:
-    """Q(s,a) against the Monte-Carlo return on the states of fresh episodes."""
+    """Q(s,a) against the Monte-Carlo return that followed, on the states of fresh episodes.
+
+    ``mc_returns`` are returns of the reward the critic learns (``r + eta r^p`` for ERSAC, ``c r`` for a
+    reward-scaled run, ``r`` otherwise: DESIGN.md section 7); ``task_returns`` of the task's own reward;
+    ``reward_factor`` is ``mean |critic reward| / mean |task reward|`` over the measured steps."""
 
     q_values: np.ndarray
     mc_returns: np.ndarray
     n_episodes: int
+    task_returns: np.ndarray | None = None
+    reward_factor: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.task_returns is None:
+            self.task_returns = self.mc_returns
 
     @property
     def mean(self) -> float:
+        """Mean of ``Q - G`` in the critic's units: its estimation error."""
         return float(np.mean(self.q_values - self.mc_returns))
-
-    @property
-    def normalized(self) -> float:
-        """Mean of ``bias / max(|MC return|, 10)``: comparable across tasks of different reward scales."""
-        return float(np.mean((self.q_values - self.mc_returns) / np.maximum(np.abs(self.mc_returns), 10.0)))
 
     @property
     def redq_normalized(self) -> tuple[float, float]:
@@ -66,6 +76,14 @@ class QBias:
         scale = max(float(np.mean(np.abs(self.mc_returns))), 1e-8)
         per_state = (self.q_values - self.mc_returns) / scale
         return float(np.mean(per_state)), float(np.std(per_state))
+
+    @property
+    def task_units_mean(self) -> float:
+        """Mean of ``Q / reward_factor - G_task``: the critic brought to the task's units and compared with the
+        task's own return. For a run whose critic learns another reward this mostly measures how well that
+        factor converts it, not the estimation error: a labelled companion of :attr:`mean`."""
+        assert self.task_returns is not None  # set in __post_init__
+        return float(np.mean(self.q_values / self.reward_factor - self.task_returns))
 
 
 def _agent(model: BaseAlgorithm) -> SAC | TD3:
@@ -90,6 +108,18 @@ def _policy_input(model: BaseAlgorithm, observation: np.ndarray) -> np.ndarray:
     return observation
 
 
+def _critic_rewards(
+    model: BaseAlgorithm, actions: list[np.ndarray], rewards: np.ndarray, observations: list[np.ndarray], reward_scale: float
+) -> np.ndarray:
+    """The rewards the critic learns for the visited steps: ``c r``, and for ERSAC ``r + eta r^p`` with ``r^p``
+    retrieved for each visited ``(s, a)`` from the memory as it stands (DESIGN.md section 7)."""
+    retrieval = getattr(model, "retrieval", None)
+    if isinstance(retrieval, EpisodicRetrieval) and retrieval.eta != 0:
+        past = retrieval.past_reward_at(np.stack(observations), np.stack(actions))
+        return reward_scale * (rewards + retrieval.eta * past)
+    return reward_scale * rewards
+
+
 def measure_q_bias(
     model: BaseAlgorithm,
     env: gym.Env,
@@ -97,28 +127,53 @@ def measure_q_bias(
     max_steps_per_episode: int = 350,
     max_episodes: int = 100,
     seed: int | None = None,
+    min_episodes: int = 1,
+    reward_scale: float = 1.0,
 ) -> QBias:
     """Roll out fresh episodes with the agent's own policy and compare ``Q(s_t, a_t)`` with the return that followed.
 
+    The return is that of the reward the critic learns (see :class:`QBias`); ``reward_scale``: the factor the
+    training env multiplies the task's reward by (a reward wrapper that ``env`` does not have).
     SAC-family agents act stochastically and the return includes the entropy bonus (their critics estimate
     the soft value of the stochastic policy); TD3-family agents act deterministically. Where there are several
     critics, Q is their minimum, as in the TD target. The first ``max_steps_per_episode`` states of each
     episode count (the return of later states is cut short by the time limit); episodes are collected until
-    ``n_states`` states or ``max_episodes`` episodes."""
+    both ``n_states`` states and ``min_episodes`` episodes, or ``max_episodes`` episodes.
+    The policy's sampling draws from a fork of torch's random state, so measuring leaves training as it was."""
     agent = _agent(model)
+    if not (math.isfinite(reward_scale) and reward_scale > 0):
+        raise ValueError(f"reward_scale must be a positive finite number; got {reward_scale!r}.")
+    devices = [agent.device] if agent.device.type == "cuda" else []
+    with th.random.fork_rng(devices=devices):
+        return _measure(agent, env, n_states, max_steps_per_episode, max_episodes, seed, min_episodes, reward_scale)
+
+
+def _measure(
+    agent: SAC | TD3,
+    env: gym.Env,
+    n_states: int,
+    max_steps_per_episode: int,
+    max_episodes: int,
+    seed: int | None,
+    min_episodes: int,
+    reward_scale: float,
+) -> QBias:
     policy = agent.policy
     q_values: list[np.ndarray] = []
     mc_returns: list[np.ndarray] = []
+    task_returns: list[np.ndarray] = []
+    critic_reward_sum = task_reward_sum = 0.0
     n_episodes = 0
     observation, _ = env.reset(seed=seed)
-    while sum(len(q) for q in q_values) < n_states and n_episodes < max_episodes:
+    while (sum(len(q) for q in q_values) < n_states or n_episodes < min_episodes) and n_episodes < max_episodes:
+        observations: list[np.ndarray] = []
         inputs: list[np.ndarray] = []
         actions: list[np.ndarray] = []
         log_probs: list[float] = []
         rewards: list[float] = []
         done = False
         while not done:
-            network_input = np.asarray(_policy_input(model, observation), dtype=np.float32)
+            network_input = np.asarray(_policy_input(agent, observation), dtype=np.float32)
             with th.no_grad():
                 obs_tensor = th.as_tensor(network_input, device=agent.device).unsqueeze(0)
                 if isinstance(agent, SAC):
@@ -127,6 +182,7 @@ def measure_q_bias(
                 else:
                     action = agent.actor(obs_tensor)
             scaled_action = action.cpu().numpy()[0]
+            observations.append(np.asarray(observation, dtype=np.float32))
             observation, reward, terminated, truncated, _ = env.step(policy.unscale_action(scaled_action))
             inputs.append(network_input)
             actions.append(scaled_action)
@@ -134,10 +190,11 @@ def measure_q_bias(
             # A task without a time limit would never end here.
             done = terminated or truncated or len(rewards) >= MAX_EPISODE_STEPS
         n_episodes += 1
-        if isinstance(agent, SAC):
-            returns = soft_returns_to_go(np.array(rewards), np.array(log_probs), _ent_coef(agent), agent.gamma)
-        else:
-            returns = discounted_returns_to_go(np.array(rewards), agent.gamma)
+        task_rewards = np.array(rewards)
+        critic_rewards = _critic_rewards(agent, actions, task_rewards, observations, reward_scale)
+        critic_reward_sum += float(np.abs(critic_rewards).sum())
+        task_reward_sum += float(np.abs(task_rewards).sum())
+        returns, task_return = (_returns_to_go(agent, r, log_probs) for r in (critic_rewards, task_rewards))
         kept = min(len(rewards), max_steps_per_episode)
         with th.no_grad():
             obs_batch = th.as_tensor(np.stack(inputs[:kept]), device=agent.device)
@@ -145,25 +202,36 @@ def measure_q_bias(
             q = th.min(th.cat(agent.critic(obs_batch, action_batch), dim=1), dim=1).values
         q_values.append(q.cpu().numpy().astype(np.float64))
         mc_returns.append(returns[:kept])
+        task_returns.append(task_return[:kept])
         observation, _ = env.reset()
-    return QBias(np.concatenate(q_values), np.concatenate(mc_returns), n_episodes)
+    factor = critic_reward_sum / task_reward_sum if task_reward_sum > 0 else reward_scale
+    return QBias(np.concatenate(q_values), np.concatenate(mc_returns), n_episodes, np.concatenate(task_returns), factor)
+
+
+def _returns_to_go(agent: SAC | TD3, rewards: np.ndarray, log_probs: list[float]) -> np.ndarray:
+    if isinstance(agent, SAC):
+        return soft_returns_to_go(rewards, np.array(log_probs), _ent_coef(agent), agent.gamma)
+    return discounted_returns_to_go(rewards, agent.gamma)
 
 
 class QBiasCallback(BaseCallback):
     """Every ``eval_freq`` env steps, log the critic's bias on fresh episodes (DESIGN.md section 7).
 
-    Logged under ``bias/``: ``mean`` (Q - MC return), ``normalized`` (mean of ``bias / max(|MC return|, 10)``),
-    ``q_mean``, ``mc_return_mean``, ``mc_return_abs_mean``, ``redq_normalized`` and ``redq_normalized_std`` (REDQ's:
-    per-state bias over the mean ``|MC return|``, its mean and std), ``n_states``, ``n_episodes``. The episodes run
-    on a separate copy of the training task (its spec without the wrappers, so no reward wrapper changes the
-    return), seeded from ``seed`` so every measurement sees new starts.
-    For ERSAC, the MC return is that of the env reward, while its critic is trained on ``r + eta r^p``:
-    compare ``q_mean`` across algorithms with that in mind.
+    Logged under ``bias/``, in the critic's own units (the return of ``r + eta r^p`` for ERSAC, of
+    ``reward_scale * r`` for a reward-scaled run, of ``r`` otherwise): ``mean`` (Q - MC return), ``q_mean``,
+    ``mc_return_mean``, ``mc_return_abs_mean``, ``redq_normalized`` and ``redq_normalized_std`` (REDQ's: per-state
+    bias over the mean ``|MC return|``, its mean and std). In the task's units, labelled so: ``task_return_mean``
+    and ``task_units_mean`` (``Q / reward_factor - task return``), with ``reward_factor``. Also ``n_states`` and
+    ``n_episodes``. The episodes run on a separate copy of the training task (its spec without the wrappers,
+    so no reward wrapper changes the return), seeded from ``seed`` so every measurement sees new starts.
 
     :param eval_freq: measure every this many env steps
     :param n_states: states per measurement (about)
     :param max_steps_per_episode: states taken from the start of each episode
     :param max_episodes: cap on episodes per measurement (early policies end episodes fast)
+    :param min_episodes: episodes per measurement at least, however many states the first ones gave
+    :param reward_scale: the factor by which the training env multiplies the task's reward (a reward-scaling
+        wrapper such as the study's control has), so the return is that of the reward the critic learns
     :param seed: seed of the first measurement's first episode
     """
 
@@ -173,18 +241,28 @@ class QBiasCallback(BaseCallback):
         n_states: int = 1000,
         max_steps_per_episode: int = 350,
         max_episodes: int = 100,
+        min_episodes: int = 10,
+        reward_scale: float = 1.0,
         seed: int = 10_000,
         verbose: int = 0,
     ):
         super().__init__(verbose)
-        if eval_freq < 1 or n_states < 1 or max_steps_per_episode < 1 or max_episodes < 1:
+        counts = (eval_freq, n_states, max_steps_per_episode, max_episodes, min_episodes)
+        if any(not isinstance(count, int) or count < 1 for count in counts):
             raise ValueError(
-                "QBiasCallback: eval_freq, n_states, max_steps_per_episode and max_episodes must be positive integers."
+                "QBiasCallback: eval_freq, n_states, max_steps_per_episode, max_episodes and min_episodes must be "
+                f"positive integers; got {counts}."
             )
+        if min_episodes > max_episodes:
+            raise ValueError(f"QBiasCallback: min_episodes ({min_episodes}) must not exceed max_episodes ({max_episodes}).")
+        if not (isinstance(reward_scale, (int, float)) and math.isfinite(reward_scale) and reward_scale > 0):
+            raise ValueError(f"QBiasCallback: reward_scale must be a positive finite number; got {reward_scale!r}.")
         self.eval_freq = eval_freq
         self.n_states = n_states
         self.max_steps_per_episode = max_steps_per_episode
         self.max_episodes = max_episodes
+        self.min_episodes = min_episodes
+        self.reward_scale = float(reward_scale)
         self.seed = seed
         self.env: gym.Env | None = None
         self._last_measured = 0
@@ -192,6 +270,11 @@ class QBiasCallback(BaseCallback):
 
     def _init_callback(self) -> None:
         _agent(self.model)
+        if unwrap_vec_normalize(self.training_env) is not None:
+            raise ValueError(
+                "QBiasCallback rolls out the task without VecNormalize, so a model trained on normalised observations "
+                "or rewards cannot be measured with it: train without VecNormalize (rl-zoo3: normalize: false)."
+            )
         spec = self.training_env.get_attr("spec", indices=[0])[0]
         if spec is None:
             raise ValueError("QBiasCallback needs a training env made from a registered Gymnasium id (its spec is None).")
@@ -209,22 +292,31 @@ class QBiasCallback(BaseCallback):
                 self.max_steps_per_episode,
                 self.max_episodes,
                 seed=self.seed + 1000 * self._n_measurements,
+                min_episodes=self.min_episodes,
+                reward_scale=self.reward_scale,
             )
             self._n_measurements += 1
+            assert bias.task_returns is not None  # set by QBias
+            redq_mean, redq_std = bias.redq_normalized
+            logged = {
+                "mean": bias.mean,
+                "q_mean": float(bias.q_values.mean()),
+                "mc_return_mean": float(bias.mc_returns.mean()),
+                "mc_return_abs_mean": float(np.abs(bias.mc_returns).mean()),
+                "redq_normalized": redq_mean,
+                "redq_normalized_std": redq_std,
+                "task_return_mean": float(bias.task_returns.mean()),
+                "task_units_mean": bias.task_units_mean,
+                "reward_factor": bias.reward_factor,
+                "n_states": len(bias.q_values),
+                "n_episodes": bias.n_episodes,
+            }
             # SB3 writes the step only in its own dumps; the CSV rows of this one need it too.
             self.logger.record("time/total_timesteps", self.num_timesteps, exclude="tensorboard")
-            self.logger.record("bias/mean", bias.mean)
-            self.logger.record("bias/normalized", bias.normalized)
-            self.logger.record("bias/q_mean", float(bias.q_values.mean()))
-            self.logger.record("bias/mc_return_mean", float(bias.mc_returns.mean()))
-            self.logger.record("bias/mc_return_abs_mean", float(np.abs(bias.mc_returns).mean()))
-            redq_mean, redq_std = bias.redq_normalized
-            self.logger.record("bias/redq_normalized", redq_mean)
-            self.logger.record("bias/redq_normalized_std", redq_std)
-            self.logger.record("bias/n_states", len(bias.q_values))
-            self.logger.record("bias/n_episodes", bias.n_episodes)
+            for name, value in logged.items():
+                self.logger.record(f"bias/{name}", value)
             if self.verbose:
-                print(f"Q-bias at {self.num_timesteps} steps: {bias.mean:.2f} (normalised {bias.normalized:.3f})")
+                print(f"Q-bias at {self.num_timesteps} steps: {bias.mean:.2f} (REDQ-normalised {redq_mean:.3f})")
             self.logger.dump(self.num_timesteps)
         return True
 

@@ -143,6 +143,14 @@ class EpisodicRetrieval:
             neighbors = state_neighbors
         else:
             neighbors = memory.slot_neighbors(slots, cast(KeyName, self.reward_key))
+        return self._weighted_returns(neighbors, episode, step, env), neighbors
+
+    def _weighted_returns(
+        self, neighbors: Neighbors, episode: th.Tensor | None, step: th.Tensor | None, env: VecNormalize | None
+    ) -> th.Tensor:
+        """``sum_n w_n G_n``: the neighbours' returns over ``return_horizon``, cut where the query's episode
+        reaches ``step``, weighted as the past-state block weights them."""
+        memory = self.memory
         horizon = self.return_horizon
         if isinstance(horizon, str):  # "episode"
             returns, valid = memory.stored_returns(neighbors)
@@ -155,7 +163,7 @@ class EpisodicRetrieval:
                 trajectories.rewards = th.as_tensor(normalized, dtype=th.float32, device=memory.device)
             returns, valid = memory.discounted_returns(trajectories, horizon)
         weights = neighbor_weights(neighbors.distance, valid, self.neighbor_weighting, self.temperature)
-        return (weights * returns).sum(dim=1), neighbors
+        return (weights * returns).sum(dim=1)
 
     # --------------------------------------------------------------- acting
     def expand_observations(self, observations: np.ndarray) -> np.ndarray:
@@ -165,6 +173,21 @@ class EpisodicRetrieval:
         obs = th.as_tensor(np.asarray(observations), dtype=th.float32, device=memory.device).reshape(-1, memory.obs_dim)
         neighbors = memory.nearest(memory.state_key(obs), "state", self.n_neighbors)
         return self.past_state(obs, neighbors, None, None).cpu().numpy()
+
+    def past_reward_at(self, observations: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """``r^p`` of ``(s, a)`` pairs that are not in the memory, from the memory as it stands (no exclusions),
+        in the task's reward units: what the critic's reward ``r + eta r^p`` would be at a visited pair.
+
+        ``actions`` are the policy's scaled actions, as the replay buffer stores them."""
+        memory = self.memory
+        obs = th.as_tensor(np.asarray(observations), dtype=th.float32, device=memory.device).reshape(-1, memory.obs_dim)
+        act = th.as_tensor(np.asarray(actions), dtype=th.float32, device=memory.device).reshape(-1, memory.action_dim)
+        if self.reward_key == "state":
+            keys = memory.state_key(obs)
+        else:
+            keys = memory.state_action_key(obs, act)
+        neighbors = memory.nearest(keys, cast(KeyName, self.reward_key), self.n_neighbors)
+        return self._weighted_returns(neighbors, None, None, None).cpu().numpy().astype(np.float64)
 
 
 def retrieval_settings(retrieval: EpisodicRetrieval) -> dict:

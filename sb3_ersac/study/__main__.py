@@ -19,7 +19,6 @@ import argparse
 import shlex
 import sys
 
-from sb3_ersac.study.report import write_report
 from sb3_ersac.study.runner import eta_variant, missing, parse_seeds, plan, run_study
 
 
@@ -75,6 +74,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     if args.command == "report":
+        # imported here: the report needs the study extra (rliable, scipy, matplotlib), training does not
+        from sb3_ersac.study.report import write_report
+
         seeds = None if args.seeds is None else parse_seeds(args.seeds)
         written = write_report(args.study_dir, args.out, args.variants, only_seeds=seeds, matched_seeds=args.matched_seeds)
         if not written:

@@ -187,9 +187,13 @@ def train_command(spec: RunSpec, study_dir: Path, extra_params: Sequence[str], c
     shared settings of a fair comparison), one torch thread, the run's folder, and through ``-params`` the
     study's callbacks, the ablation's eta and the control's reward scale."""
     folder = spec.folder(study_dir)
+    # the control's critic learns c r: its bias is measured against the return of c r (DESIGN.md section 7)
+    bias_kwargs: dict[str, float] = {"eval_freq": spec.bias_freq}
+    if control_scale is not None:
+        bias_kwargs["reward_scale"] = control_scale
     callbacks = [
         {"sb3_ersac.common.callbacks.CSVLogCallback": {"folder": str(folder)}},
-        {"sb3_ersac.common.callbacks.QBiasCallback": {"eval_freq": spec.bias_freq}},
+        {"sb3_ersac.common.callbacks.QBiasCallback": bias_kwargs},
     ]
     params = [f"callback:{callbacks!r}"]
     _, eta = parse_variant(spec.variant)
