@@ -1,7 +1,6 @@
 """sb3_ersac.study.report on a tiny study written by hand in the runner's layout."""
 
 import csv
-import importlib.util
 import json
 
 import numpy as np
@@ -15,18 +14,24 @@ ENVS = ("Pendulum-v1", "MountainCarContinuous-v0")
 TIMESTEPS = np.array([500, 1000, 1500, 2000])
 BIAS_HEADER = ["time/total_timesteps", "rollout/ep_rew_mean", "bias/mean", "bias/normalized", "bias/q_mean"]
 BIAS_HEADER += ["bias/mc_return_mean"]
+CRITIC_BIAS_HEADER = ["bias/mean", "bias/redq_normalized", "bias/redq_normalized_std", "bias/task_units_mean"]
+CRITIC_BIAS_HEADER += ["bias/reward_factor"]
 
 
-def write_run(root, variant, algo, env, seed, results, eta=None, bias=None, finished=True):
-    """One run dir; ``bias``: values of bias/mean at TIMESTEPS (rows in between have empty bias cells), None for
-    a progress.csv without bias columns."""
+def write_run(root, variant, algo, env, seed, results, eta=None, bias=None, finished=True, critic_bias=None):
+    """One run dir; ``bias``: values of bias/mean at TIMESTEPS (rows in between have empty bias cells), as the
+    callback logged them before 2026-12-16; None for a progress.csv without bias columns. ``critic_bias``: rows
+    ``(mean, redq, redq_std, task_units, factor)`` per measurement as the callback logs them now."""
     run_dir = root / "runs" / variant / env / f"seed{seed}"
     eval_dir = run_dir / algo / f"{env}_1"
     eval_dir.mkdir(parents=True)
     np.savez(eval_dir / "evaluations.npz", timesteps=TIMESTEPS[: len(results)], results=results)
     with open(run_dir / "progress.csv", "w", newline="") as file:
         writer = csv.writer(file)
-        if bias is None:
+        if critic_bias is not None:
+            writer.writerow(["time/total_timesteps", *CRITIC_BIAS_HEADER])
+            writer.writerows([[step, *values] for step, values in zip(TIMESTEPS, critic_bias)])
+        elif bias is None:
             writer.writerow(["time/total_timesteps", "rollout/ep_rew_mean"])
             writer.writerows([[step, -1.0] for step in TIMESTEPS])
         else:
@@ -81,10 +86,12 @@ def test_every_expected_file_is_written(study):
     expected = {
         "table.md",
         "table.csv",
-        "aggregate.csv",
-        "aggregate.png",
+        "curves.csv",
+        "curves.png",
         "qbias.csv",
+        "qbias.png",
         "qbias_final.md",
+        "qbias_final_task.md",
         "eta_ablation.csv",
         "eta_ablation.png",
         "eta_ablation.md",
@@ -94,8 +101,7 @@ def test_every_expected_file_is_written(study):
         "table_curve_mean.md",
         "table_final.md",
     }
-    for env in ENVS:
-        expected |= {f"curves_{env}.png", f"curves_{env}.csv", f"qbias_{env}.png"}
+    # no paper task among ENVS: no aggregates (see test_statistics_of_a_study_on_paper_tasks)
     assert sorted(path.name for path in written) == sorted(expected)
     assert sorted(path.name for path in out.iterdir()) == sorted(expected)
     assert all(path.stat().st_size > 0 for path in written)
@@ -140,73 +146,10 @@ def test_format_table_marks_missing_cells_and_step_ranges():
     assert last_line == "| A-v0 | -1.2 (1 seed, 20k-1M steps) | – |"  # no spread claimed from one seed
 
 
-def test_iqm_is_scipy_trim_mean():
-    scores = np.array([5.0, 1.0, 9.0, 3.0, 7.0, 2.0, 8.0, 100.0])
-    assert report.iqm(scores) == pytest.approx(np.mean([3.0, 5.0, 7.0, 8.0]))  # the middle 4 of 8
-    assert report.iqm(np.array([4.0, 1.0, 2.0])) == pytest.approx(7 / 3)  # int(0.75) == 0: nothing cut
-    if importlib.util.find_spec("scipy") is not None:
-        from scipy import stats
-
-        for n in range(1, 12):
-            x = np.random.default_rng(n).normal(size=n)
-            assert report.iqm(x) == pytest.approx(stats.trim_mean(x, 0.25))
-
-
-def test_bootstrap_ci():
-    scores = np.random.default_rng(1).uniform(size=20)
-    low, high = report.bootstrap_ci(scores, n_resamples=500, seed=3)
-    assert low < report.iqm(scores) < high
-    assert (low, high) == report.bootstrap_ci(scores, n_resamples=500, seed=3)
-    assert np.isnan(report.bootstrap_ci(scores[:1])).all()
-    if importlib.util.find_spec("scipy") is not None:
-        from scipy import stats
-
-        ci = stats.bootstrap((scores,), report.iqm, n_resamples=500, method="percentile", rng=3).confidence_interval
-        np.testing.assert_allclose((low, high), (ci.low, ci.high))
-
-
-def test_aggregate_is_iqm_of_min_max_normalised_scores(study):
-    _, out, _, results = study
-    rows = {(row["task"], row["variant"]): row for row in read_csv(out / "aggregate.csv")}
-    pooled = {"ersac": [], "sac-rscale": []}
-    for env in ENVS:
-        scores = {key: best(rewards) for key, rewards in results.items() if key[0] == env and key[1] in pooled}
-        low, high = min(scores.values()), max(scores.values())
-        for (_, variant, _), score in scores.items():
-            pooled[variant].append((score - low) / (high - low))
-    for variant, scores in pooled.items():
-        row = rows["+".join(sorted(ENVS)), variant]
-        assert int(row["n_runs"]) == len(scores) == (6 if variant == "ersac" else 4)
-        assert float(row["iqm"]) == pytest.approx(report.iqm(np.array(scores)))
-        assert float(row["ci_low"]) <= float(row["iqm"]) <= float(row["ci_high"])
-    assert {task for task, _ in rows} == {"+".join(sorted(ENVS)), *ENVS}
-
-
-def test_only_tasks_run_with_the_same_variants_are_pooled(tmp_path):
-    """Tranche 2 has no TD3: pooling TD3's tranche-1 runs against ERSAC's runs of both tranches would rank them
-    on different tasks."""
-    rng = np.random.default_rng(2)
-    grid = {"A-v0": ("ersac", "td3"), "B-v0": ("ersac", "td3"), "C-v0": ("ersac",), "D-v0": ("ersac",)}
-    for env, variants in grid.items():
-        for variant in variants:
-            write_run(tmp_path, variant, variant, env, 0, rng.normal(size=(4, 2)))
-    rows = report.aggregate_rows(report.load_study(tmp_path), ["ersac", "td3"], n_resamples=50)
-    pooled = {(row["task"], row["variant"]): row["n_runs"] for row in rows if "+" in row["task"]}
-    assert pooled == {("A-v0+B-v0", "ersac"): 2, ("A-v0+B-v0", "td3"): 2, ("C-v0+D-v0", "ersac"): 2}
-    assert {row["task"] for row in rows if "+" not in row["task"]} == set(grid)
-
-
-def test_a_task_where_every_run_scores_the_same_gives_one_half(tmp_path):
-    for seed in (0, 1):
-        write_run(tmp_path, "sac", "sac", "Pendulum-v1", seed, np.full((2, 2), -3.0))
-    normalized = report.normalized_scores(report.load_study(tmp_path), ["sac"])
-    np.testing.assert_array_equal(normalized["Pendulum-v1"]["sac"], [0.5, 0.5])
-
-
 def test_curves_are_mean_and_std_over_seeds(study):
     _, out, _, results = study
     for env in ENVS:
-        rows = [row for row in read_csv(out / f"curves_{env}.csv") if row["variant"] == "ersac"]
+        rows = [row for row in read_csv(out / "curves.csv") if row["variant"] == "ersac" and row["env"] == env]
         curves = np.stack([results[env, "ersac", seed].mean(axis=1) for seed in (0, 1, 2)])
         assert [int(row["timestep"]) for row in rows] == TIMESTEPS.tolist()
         np.testing.assert_allclose([float(row["mean"]) for row in rows], curves.mean(axis=0))
@@ -214,23 +157,32 @@ def test_curves_are_mean_and_std_over_seeds(study):
         assert {row["n_seeds"] for row in rows} == {"3"}
 
 
-def test_qbias_skips_variants_without_bias_rows(study):
+def test_qbias_of_an_older_log_is_in_task_units_only(study):
+    """The fixture's logs are of the callback before 2026-12-16: an ERSAC critic (eta 0.1) was measured against the
+    task's return, so only its task-units bias, q_mean / factor - mc_return_mean, can be read."""
     root, out, _, _ = study
     rows = read_csv(out / "qbias.csv")
     assert {(row["env"], row["variant"]) for row in rows} == {(env, "ersac") for env in ENVS}
-    assert report.read_bias(root / "runs/sac-rscale/Pendulum-v1/seed0/progress.csv") is None
-    logs = [report.read_bias(root / f"runs/ersac/Pendulum-v1/seed{seed}/progress.csv") for seed in (0, 1, 2)]
-    assert logs[0][0].tolist() == TIMESTEPS.tolist()  # the rows with empty bias cells are dropped
+    runs = {(run.env, run.variant, run.seed): run for run in report.load_study(root)}
+    assert report.read_bias(runs["Pendulum-v1", "sac-rscale", 0]) is None
+    logs = [report.read_bias(runs["Pendulum-v1", "ersac", seed]) for seed in (0, 1, 2)]
+    assert logs[0].timesteps.tolist() == TIMESTEPS.tolist()  # the rows with empty bias cells are dropped
+    assert all(log.critic is None and log.redq is None for log in logs)
     pendulum = [row for row in rows if row["env"] == "Pendulum-v1"]
-    np.testing.assert_allclose([float(row["bias_mean"]) for row in pendulum], np.mean([log[1] for log in logs], axis=0))
-    normalized_std = np.std([log[2] for log in logs], axis=0, ddof=1)
-    np.testing.assert_allclose([float(row["normalized_std"]) for row in pendulum], normalized_std)
-    # the final-bias table: the last measurement, over the same seeds; "–" for the variant without bias logs
-    final = (out / "qbias_final.md").read_text().splitlines()
-    last = np.array([log[1][-1] for log in logs])
-    normalized = np.mean([log[2][-1] for log in logs])
+    task_units = np.array([log.task_units for log in logs])
+    # the fixture logs bias/mean b, q_mean b - 5 and mc_return_mean -5, and the run has no reward factor (1)
+    progress = [read_csv(root / f"runs/ersac/Pendulum-v1/seed{seed}/progress.csv") for seed in (0, 1, 2)]
+    biases = np.array([[float(row["bias/mean"]) for row in log if row["bias/mean"]] for log in progress])
+    np.testing.assert_allclose(task_units, biases)
+    np.testing.assert_allclose([float(row["task_units_mean"]) for row in pendulum], biases.mean(axis=0))
+    np.testing.assert_allclose([float(row["task_units_std"]) for row in pendulum], biases.std(axis=0, ddof=1))
+    assert {row["n_redq"] for row in pendulum} == {"0"}
+    final = (out / "qbias_final_task.md").read_text().splitlines()
+    last = biases[:, -1]
     assert final[0] == "| Task | ersac | sac-rscale |"
-    assert f"| Pendulum-v1 | {last.mean():+.1f} ± {last.std(ddof=1):.1f} ({normalized:+.2f}) at 2k | – |" in final
+    assert f"| Pendulum-v1 | {last.mean():+.1f} ± {last.std(ddof=1):.1f} (3 seeds, at 2k) | – |" in final
+    # nothing in the critic's units: an empty table
+    assert (out / "qbias_final.md").read_text().splitlines()[2:] == []
 
 
 def test_eta_ablation_uses_only_the_seeds_the_ablation_has(study):
@@ -304,3 +256,100 @@ def test_matched_seeds_compares_each_task_on_the_seeds_every_variant_has(study, 
     summary = (tmp_path / "summary.md").read_text()
     assert "Left out of the tables and figures" in summary
     assert "ersac MountainCarContinuous-v0 seed 2, ersac Pendulum-v1 seed 2." in summary
+
+
+PAPER_ENVS = ("Hopper-v5", "Walker2d-v5")
+
+
+@pytest.fixture(scope="module")
+def paper_study(tmp_path_factory):
+    """ERSAC, SAC and the control on two of the paper's tasks, logged by today's Q-bias callback; final
+    performance kept per (env, variant, seed)."""
+    root = tmp_path_factory.mktemp("paper_study")
+    rng = np.random.default_rng(5)
+    finals, biases = {}, {}
+    seeds = {"ersac": (0, 1, 2, 3), "sac": (0, 1, 2), "sac-rscale": (0, 1, 2, 3)}
+    for env in PAPER_ENVS:
+        for variant, variant_seeds in seeds.items():
+            for seed in variant_seeds:
+                results = rng.normal(1000.0 + 300 * (variant == "ersac"), 200.0, size=(4, 2))
+                critic_bias = rng.normal(0.0, 1.0, size=(4, 5))
+                critic_bias[:, 4] = 1.5  # the reward factor
+                write_run(root, variant, variant.split("-")[0], env, seed, results, critic_bias=critic_bias)
+                finals[env, variant, seed] = results.mean(axis=1)[-10:].mean()
+                biases[env, variant, seed] = critic_bias
+    out = root / "results"
+    report.write_report(root, out, bootstrap_samples=300)
+    return root, out, finals, biases
+
+
+def test_statistics_of_a_study_on_paper_tasks(paper_study):
+    from scipy import stats as scipy_stats
+
+    _, out, finals, _ = paper_study
+    # the pool: both tasks, the seeds every variant has (0-2); min-max per task over the pool's runs
+    normalized = {}
+    for env in PAPER_ENVS:
+        cell = {variant: [finals[env, variant, seed] for seed in (0, 1, 2)] for variant in ("ersac", "sac", "sac-rscale")}
+        low, high = min(map(min, cell.values())), max(map(max, cell.values()))
+        for variant, values in cell.items():
+            normalized.setdefault(variant, []).append((np.array(values) - low) / (high - low))
+    iqm = {row["variant"]: row for row in read_csv(out / "aggregate.csv")}
+    for variant, columns in normalized.items():
+        scores = np.stack(columns, axis=1)  # (seeds, tasks)
+        row = iqm[variant]
+        assert float(row["iqm"]) == pytest.approx(scipy_stats.trim_mean(scores.ravel(), 0.25))
+        assert float(row["ci_low"]) <= float(row["iqm"]) <= float(row["ci_high"])
+        assert (row["n_tasks"], row["n_seeds"]) == ("2", "3")
+    improvement = {(row["x"], row["y"]): row for row in read_csv(out / "improvement.csv")}
+    x, y = np.stack(normalized["ersac"], axis=1), np.stack(normalized["sac"], axis=1)
+    by_hand = np.mean([np.mean(x[:, task, None] > y[None, :, task]) for task in range(2)])  # no ties in normal draws
+    assert float(improvement["ersac", "sac"]["probability"]) == pytest.approx(by_hand)
+    profiles = [row for row in read_csv(out / "profiles.csv") if row["variant"] == "ersac"]
+    assert float(profiles[10]["tau"]) == pytest.approx(0.5)
+    assert float(profiles[10]["fraction"]) == pytest.approx(np.mean(x > 0.5))
+
+    # per task: every run of each side (ersac 4 seeds, sac 3), Welch's t-test computed by hand
+    differences = {(row["env"], row["x"], row["y"]): row for row in read_csv(out / "differences.csv")}
+    for env in PAPER_ENVS:
+        a = np.array([finals[env, "ersac", seed] for seed in range(4)])
+        b = np.array([finals[env, "sac", seed] for seed in range(3)])
+        va, vb = a.var(ddof=1) / len(a), b.var(ddof=1) / len(b)
+        t = (a.mean() - b.mean()) / np.sqrt(va + vb)
+        df = (va + vb) ** 2 / (va**2 / (len(a) - 1) + vb**2 / (len(b) - 1))
+        row = differences[env, "ersac", "sac"]
+        assert (row["n_x"], row["n_y"]) == ("4", "3") and row["test"] == "Welch's t-test, two-sided"
+        assert float(row["difference"]) == pytest.approx(a.mean() - b.mean())
+        assert float(row["p_value"]) == pytest.approx(2 * scipy_stats.t.sf(abs(t), df))
+        half_width = scipy_stats.t.ppf(0.975, df) * np.sqrt(va + vb)
+        assert float(row["ci_low"]) == pytest.approx(a.mean() - b.mean() - half_width)
+        assert float(row["ci_high"]) == pytest.approx(a.mean() - b.mean() + half_width)
+        assert (env, "ersac", "sac-rscale") in differences
+    summary = (out / "summary.md").read_text()
+    assert "Welch's t-test" in summary and "Pool: Hopper-v5, Walker2d-v5; seeds 0-2" in summary
+    assert {"aggregate.png", "profiles.png"} <= {path.name for path in out.iterdir()}
+
+
+def test_qbias_in_the_critic_units_of_todays_log(paper_study):
+    _, out, _, biases = paper_study
+    rows = {(row["env"], row["variant"], int(row["timestep"])): row for row in read_csv(out / "qbias.csv")}
+    for variant, seeds in (("ersac", range(4)), ("sac", range(3))):
+        logs = np.stack([biases["Hopper-v5", variant, seed] for seed in seeds])  # (seeds, measurements, 5)
+        row = rows["Hopper-v5", variant, 2000]
+        assert float(row["critic_mean"]) == pytest.approx(logs[:, -1, 0].mean())
+        assert float(row["redq_mean"]) == pytest.approx(logs[:, -1, 1].mean())
+        assert float(row["redq_std"]) == pytest.approx(logs[:, -1, 1].std(ddof=1))
+        assert float(row["redq_state_std_mean"]) == pytest.approx(logs[:, -1, 2].mean())
+        assert float(row["task_units_mean"]) == pytest.approx(logs[:, -1, 3].mean())
+    last = np.stack([biases["Hopper-v5", "ersac", seed] for seed in range(4)])[:, -1]
+    cell = f"{last[:, 1].mean():+.3f} ± {last[:, 1].std(ddof=1):.3f} [{last[:, 2].mean():.2f}] (4 seeds, at 2k)"
+    assert f"| Hopper-v5 | {cell} |" in (out / "qbias_final.md").read_text()
+
+
+def test_no_aggregate_from_one_shared_seed(tmp_path):
+    for variant in ("ersac", "sac"):
+        for env in PAPER_ENVS:
+            write_run(tmp_path, variant, variant, env, 0, np.random.default_rng(0).normal(size=(10, 2)))
+    written = {path.name for path in report.write_report(tmp_path, tmp_path / "out", bootstrap_samples=10)}
+    assert "aggregate.csv" not in written and "differences.csv" in written
+    assert {row["p_value"] for row in read_csv(tmp_path / "out" / "differences.csv")} == {"nan"}

@@ -159,16 +159,11 @@ def test_a_run_killed_half_way_is_redone(tmp_path):
 def test_report_of_a_tiny_real_study(tiny_study, tmp_path):
     study, specs = tiny_study
     written = {path.name for path in write_report(study, tmp_path)}
-    assert {"table.md", "table.csv", "aggregate.csv", "aggregate.png", "curves_Pendulum-v1.png"} <= written
-    assert {
-        "curves_Pendulum-v1.csv",
-        "qbias_Pendulum-v1.png",
-        "qbias.csv",
-        "runs.csv",
-        "summary.md",
-        "table_curve_mean.md",
-        "qbias_final.md",
-    } <= written
+    assert {"table.md", "table.csv", "table_final.md", "curves.png", "curves.csv", "runs.csv", "summary.md"} <= written
+    assert {"qbias.png", "qbias.csv", "qbias_final.md", "qbias_final_task.md", "table_curve_mean.md"} <= written
+    # today's callback: every variant's bias in its critic's units, REDQ-normalised, and in the task's units
+    final_bias = (tmp_path / "qbias_final.md").read_text()
+    assert final_bias.count("(1 seed, at 400)") == 3, final_bias
     table = (tmp_path / "table.md").read_text()
     for spec in specs:
         with np.load(next(spec.folder(study).glob("*/Pendulum-v1_1/evaluations.npz"))) as data:

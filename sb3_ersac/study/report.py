@@ -1,10 +1,12 @@
-"""A study's finished runs, aggregated into ``docs/results/``: Table 1, an IQM summary, curves, Q-bias, eta ablation.
+"""A study's finished runs, aggregated into ``docs/results/``: Table 1, rliable's aggregates, curves, Q-bias, eta ablation.
 
 The runner writes ``<study>/runs/<variant>/<env>/seed<k>/`` with ``progress.csv`` (SB3's CSV log), rl-zoo3's
 ``<algo>/<env>_1/evaluations.npz`` and, last, ``run.json``: a run counts only once ``run.json`` exists.
-The score of a run is its best mean evaluation reward (max over evaluations of the mean over episodes), the
-metric of the paper's Table 1, read from rl-zoo3's ``evaluations.npz`` (:func:`find_runs`). Every PNG gets a
-CSV beside it holding exactly the numbers plotted, so a figure can be checked or redrawn without the runs.
+The headline of a run is its final performance, the mean evaluation reward over its last 10 evaluations (DESIGN.md
+section 8); beside it the mean over the whole curve and, labelled as the paper's metric, the best mean evaluation
+reward (its ``score``), all read from rl-zoo3's ``evaluations.npz`` (:func:`find_runs`). The aggregates over tasks
+and the per-task tests are rliable's and scipy's (:mod:`sb3_ersac.study.stats`). Every PNG gets a CSV beside it
+holding exactly the numbers plotted, so a figure can be checked or redrawn without the runs.
 """
 
 from __future__ import annotations
@@ -222,9 +224,9 @@ def matched_seed_runs(runs: list[StudyRun]) -> list[StudyRun]:
     return kept
 
 
-def _spread(std: float, n_seeds: int) -> str:
+def _spread(std: float, n_seeds: int, spec: str = ".1f") -> str:
     """`` ± std``, or nothing for one seed: "± 0.0" would claim a spread one seed cannot show."""
-    return f" ± {std:.1f}" if n_seeds > 1 else ""
+    return f" ± {std:{spec}}" if n_seeds > 1 else ""
 
 
 def _task_grid(
@@ -260,80 +262,6 @@ def format_table(rows: list[dict], variants: list[str], statistic: str = "") -> 
     return _task_grid({(row["env"], row["variant"]): row for row in rows}, variants, text)
 
 
-def normalized_scores(runs: list[StudyRun], variants: list[str]) -> dict[str, dict[str, np.ndarray]]:
-    """env -> variant -> the runs' scores, min-max normalised per task over all runs of ``variants`` on it.
-
-    Rewards of different tasks have unrelated scales; after this the worst run of a task is 0 and the best 1,
-    so tasks can be pooled. A task where every run scored the same gives 0.5 to all."""
-    normalized = {}
-    for env in _envs(runs):
-        cells = {}
-        for variant in variants:
-            scores = np.array([run.score for run in runs if run.env == env and run.variant == variant])
-            if len(scores):
-                cells[variant] = scores
-        if not cells:
-            continue
-        every = np.concatenate(list(cells.values()))
-        low, high = every.min(), every.max()
-        normalized[env] = {
-            variant: (scores - low) / (high - low) if high > low else np.full(len(scores), 0.5)
-            for variant, scores in cells.items()
-        }
-    return normalized
-
-
-def iqm(scores: np.ndarray, axis: int = -1) -> np.ndarray:
-    """Interquartile mean along ``axis``: the mean of the middle 50%, exactly ``scipy.stats.trim_mean(scores, 0.25)``
-    (which cuts ``int(0.25 * n)`` values at each end). Written here because scipy is not a dependency."""
-    scores = np.sort(np.asarray(scores, dtype=np.float64), axis=axis)
-    n = scores.shape[axis]
-    cut = int(0.25 * n)
-    return np.take(scores, np.arange(cut, n - cut), axis=axis).mean(axis=axis)
-
-
-def bootstrap_ci(scores: np.ndarray, n_resamples: int = 2000, seed: int = 0, confidence: float = 0.95) -> tuple[float, float]:
-    """Percentile bootstrap confidence interval of the IQM over runs; NaN with fewer than 2 runs.
-
-    The same computation as ``scipy.stats.bootstrap((scores,), iqm, method="percentile", rng=seed)``: resampled
-    indices from ``default_rng(seed).integers(0, n, (n_resamples, n))``, linear percentiles."""
-    scores = np.asarray(scores, dtype=np.float64)
-    if len(scores) < 2:
-        return float("nan"), float("nan")
-    resampled = scores[np.random.default_rng(seed).integers(0, len(scores), (n_resamples, len(scores)))]
-    alpha = (1 - confidence) / 2
-    low, high = np.percentile(iqm(resampled, axis=-1), [100 * alpha, 100 * (1 - alpha)])
-    return float(low), float(high)
-
-
-def pooled_groups(normalized: dict[str, dict[str, np.ndarray]]) -> list[list[str]]:
-    """The tasks that may be pooled together: those run with the same set of variants, several tasks a group.
-
-    A variant pooled over tasks others lack would be ranked on other ground (tranche 2 has no TD3 or DDPG)."""
-    groups: dict[frozenset, list[str]] = defaultdict(list)
-    for env, cells in normalized.items():
-        groups[frozenset(cells)].append(env)
-    return [envs for envs in groups.values() if len(envs) > 1]
-
-
-def aggregate_rows(runs: list[StudyRun], variants: list[str], n_resamples: int = 2000, seed: int = 0) -> list[dict]:
-    """IQM and 95% bootstrap CI of the normalised scores per variant: per group of :func:`pooled_groups` (``task``
-    is its envs joined by ``+``), then per task."""
-    normalized = normalized_scores(runs, variants)
-    groups = [
-        ("+".join(envs), variant, np.concatenate([normalized[env][variant] for env in envs]))
-        for envs in pooled_groups(normalized)
-        for variant in variants
-        if variant in normalized[envs[0]]
-    ]
-    groups += [(env, variant, scores) for env, cells in normalized.items() for variant, scores in cells.items()]
-    rows = []
-    for task, variant, scores in groups:
-        low, high = bootstrap_ci(scores, n_resamples, seed)
-        rows.append(dict(task=task, variant=variant, n_runs=len(scores), iqm=float(iqm(scores)), ci_low=low, ci_high=high))
-    return rows
-
-
 def _stack(series: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
     """(timesteps, values of shape (n_runs, length)) of several runs' (timesteps, values), truncated to the shortest.
 
@@ -354,59 +282,107 @@ def curve_rows(runs: list[StudyRun], variants: list[str], env: str) -> list[dict
             continue
         timesteps, curves = _stack([(run.evaluations.timesteps, run.evaluations.mean_curve) for run in cell])
         for timestep, mean, std in zip(timesteps, curves.mean(axis=0), sample_std(curves, axis=0)):
-            rows.append(dict(variant=variant, timestep=int(timestep), mean=float(mean), std=float(std), n_seeds=len(cell)))
+            rows.append(
+                dict(env=env, variant=variant, timestep=int(timestep), mean=float(mean), std=float(std), n_seeds=len(cell))
+            )
     return rows
 
 
-def read_bias(progress_csv: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """(``time/total_timesteps``, ``bias/mean``, ``bias/normalized``) of the rows of an SB3 ``progress.csv`` that have a
-    bias value (SB3 leaves the other cells empty); ``bias/normalized`` is NaN where absent. None without any."""
-    rows = read_csv_log(progress_csv, ("bias/mean", "time/total_timesteps"))
+@dataclass
+class BiasLog:
+    """The Q-bias measurements of one run (:class:`~sb3_ersac.common.callbacks.QBiasCallback`'s rows)."""
+
+    timesteps: np.ndarray
+    # Q - G in the critic's own units, REDQ-normalised, and the per-state std of that; None where the log
+    # cannot give them (an ERSAC or control run logged before the callback measured in the critic's units)
+    critic: np.ndarray | None
+    redq: np.ndarray | None
+    redq_state_std: np.ndarray | None
+    task_units: np.ndarray  # Q / reward factor - G of the task's reward
+
+
+def _learns_the_task_reward(run: StudyRun) -> bool:
+    return not run.info.get("control_scale") and not (run.algo == "ersac" and (run.eta or 0.0) != 0.0)
+
+
+def read_bias(run: StudyRun) -> BiasLog | None:
+    """The Q-bias rows of ``run``'s ``progress.csv`` (SB3 leaves the other rows' bias cells empty); None without any.
+
+    A log with ``bias/reward_factor`` was measured in the critic's units. An older one measured every critic
+    against the task's return: its bias is the critic's own only where the critic learns the task's reward, and
+    its task-units bias is ``q_mean / factor - mc_return_mean`` with the run's recorded reward factor."""
+    rows = read_csv_log(run.path / "progress.csv", ("bias/mean", "time/total_timesteps"))
     if not rows:
         return None
-    timesteps = np.array([int(float(row["time/total_timesteps"])) for row in rows])
-    bias = np.array([float(row["bias/mean"]) for row in rows])
-    normalized = np.array([float(row.get("bias/normalized") or "nan") for row in rows])
-    return timesteps, bias, normalized
+
+    def column(name: str) -> np.ndarray:
+        return np.array([float(row.get(name) or "nan") for row in rows])
+
+    timesteps = column("time/total_timesteps").astype(int)
+    critic = column("bias/mean"), column("bias/redq_normalized"), column("bias/redq_normalized_std")
+    if rows[0].get("bias/reward_factor"):
+        return BiasLog(timesteps, *critic, column("bias/task_units_mean"))
+    factor = run.reward_scale or run.info.get("control_scale") or 1.0
+    task_units = column("bias/q_mean") / factor - column("bias/mc_return_mean")
+    if _learns_the_task_reward(run):
+        return BiasLog(timesteps, *critic, task_units)
+    return BiasLog(timesteps, None, None, None, task_units)
+
+
+def _seed_stats(prefix: str, values: np.ndarray) -> dict[str, float]:
+    """``<prefix>_mean``, ``<prefix>_std`` (sample std, ddof=1) and ``n_<prefix>`` over the seeds that have a finite
+    value in ``values`` (one per seed; NaN where a run's log lacks the column)."""
+    finite = values[np.isfinite(values)]
+    if not finite.size:
+        return {f"{prefix}_mean": float("nan"), f"{prefix}_std": float("nan"), f"n_{prefix}": 0}
+    return {f"{prefix}_mean": float(finite.mean()), f"{prefix}_std": float(sample_std(finite)), f"n_{prefix}": finite.size}
 
 
 def qbias_rows(runs: list[StudyRun], variants: list[str]) -> list[dict]:
-    """Q-value bias over training per (env, variant): mean and std over the seeds that logged it."""
+    """Q-value bias over training per (env, variant, measurement), each statistic over the seeds whose log gives it
+    (``n_<statistic>``): in the critic's units (``critic``; REDQ-normalised, ``redq``; ``redq_state_std``, the
+    per-state std of the REDQ-normalised bias) and in the task's units (``task_units``)."""
     rows = []
     for env in _envs(runs):
         for variant in variants:
-            read = [read_bias(run.path / "progress.csv") for run in runs if run.env == env and run.variant == variant]
+            read = [read_bias(run) for run in runs if run.env == env and run.variant == variant]
             logs = [log for log in read if log is not None]
             if not logs:
                 continue
-            timesteps, bias = _stack([(log[0], log[1]) for log in logs])
-            _, normalized = _stack([(log[0], log[2]) for log in logs])
+            columns = {}
+            for name in ("critic", "redq", "redq_state_std", "task_units"):
+                series = [(log.timesteps, _or_nan(getattr(log, name), log.timesteps)) for log in logs]
+                timesteps, columns[name] = _stack(series)
             for i, timestep in enumerate(timesteps):
-                rows.append(
-                    {
-                        "env": env,
-                        "variant": variant,
-                        "timestep": int(timestep),
-                        "bias_mean": float(bias[:, i].mean()),
-                        "bias_std": float(sample_std(bias[:, i])),
-                        "normalized_mean": float(normalized[:, i].mean()),
-                        "normalized_std": float(sample_std(normalized[:, i])),
-                        "n_seeds": len(logs),
-                    }
-                )
+                row: dict = {"env": env, "variant": variant, "timestep": int(timestep), "n_seeds": len(logs)}
+                for name, values in columns.items():
+                    row |= _seed_stats(name, values[:, i])
+                rows.append(row)
     return rows
 
 
-def format_final_bias(rows: list[dict], variants: list[str]) -> str:
-    """Markdown of the last Q-bias measurement of each (env, variant) in :func:`qbias_rows`: ``mean ± std (normalised
-    mean)`` over seeds, ``–`` where none was logged."""
+def _or_nan(values: np.ndarray | None, timesteps: np.ndarray) -> np.ndarray:
+    return np.full(len(timesteps), np.nan) if values is None else values
+
+
+def format_final_bias(rows: list[dict], variants: list[str], units: str = "critic") -> str:
+    """Markdown of the last Q-bias measurement of each (env, variant) in :func:`qbias_rows`, ``–`` where none.
+
+    ``units="critic"``: REDQ-normalised bias in the critic's units, ``mean ± sample std over seeds [mean per-state
+    std]``; ``"task"``: the task-units bias ``Q / factor - G_task``, ``mean ± sample std``. Then the seeds and step."""
+    key = "redq" if units == "critic" else "task_units"
     last = {}
     for row in rows:
-        last[row["env"], row["variant"]] = row  # rows run in timestep order, so the last one stays
+        if row[f"n_{key}"]:
+            last[row["env"], row["variant"]] = row  # rows run in timestep order, so the last one stays
 
     def text(row: dict) -> str:
-        spread = _spread(row["bias_std"], row["n_seeds"])
-        return f"{row['bias_mean']:+.1f}{spread} ({row['normalized_mean']:+.2f}) at {_short_steps(row['timestep'])}"
+        n = row[f"n_{key}"]
+        at = f"({_count(n, 'seed')}, at {_short_steps(row['timestep'])})"
+        if units == "task":
+            return f"{row['task_units_mean']:+.1f}{_spread(row['task_units_std'], n)} {at}"
+        per_state = "–" if not row["n_redq_state_std"] else f"{row['redq_state_std_mean']:.2f}"
+        return f"{row['redq_mean']:+.3f}{_spread(row['redq_std'], n, '.3f')} [{per_state}] {at}"
 
     return _task_grid(last, variants, text)
 
@@ -492,75 +468,200 @@ def _pyplot():
     return pyplot
 
 
-def _save(figure, path: Path) -> Path:
-    figure.tight_layout()
+def _save(figure, path: Path, legend_space: float = 0.0) -> Path:
+    """Lay out and write ``figure``; ``legend_space``: the figure's bottom fraction kept for a figure legend."""
+    figure.tight_layout(rect=(0.0, legend_space, 1.0, 1.0))
     figure.savefig(path, dpi=120)
     _pyplot().close(figure)
     return path
 
 
-def _slug(env: str) -> str:
-    return env.replace("/", "_")
+def _panels(n: int, columns: int, width: float, height: float):
+    """A figure with ``n`` panels in rows of ``columns``; the unused panels of the last row are hidden."""
+    columns = min(columns, n)
+    rows = -(-n // columns)
+    figure, axes = _pyplot().subplots(rows, columns, figsize=(width * columns, height * rows), squeeze=False)
+    for extra in axes.flat[n:]:
+        extra.set_visible(False)
+    return figure, list(axes.flat[:n])
 
 
-def _write_aggregate(rows: list[dict], out_dir: Path) -> list[Path]:
-    tasks = list(dict.fromkeys(row["task"] for row in rows))  # the pooled groups first, then each task
-    figure, panels = _pyplot().subplots(len(tasks), 1, figsize=(6.4, 0.45 * len(rows) + 1.2 * len(tasks)), squeeze=False)
-    for axes, task in zip(panels[:, 0], tasks):
-        shown = [row for row in rows if row["task"] == task]
-        y = np.arange(len(shown))[::-1]
-        centre = np.array([row["iqm"] for row in shown])
-        low = np.nan_to_num(centre - np.array([row["ci_low"] for row in shown]))
-        high = np.nan_to_num(np.array([row["ci_high"] for row in shown]) - centre)
-        axes.errorbar(centre, y, xerr=[low, high], fmt="o", capsize=4)
-        axes.set_yticks(y, [f"{row['variant']} ({_count(row['n_runs'], 'run')})" for row in shown])
-        axes.set_xlim(-0.05, 1.05)
-        axes.set_title(task.replace("+", " + "), fontsize=10)
-        axes.grid(alpha=0.3, axis="x")
-    panels[-1, 0].set_xlabel("IQM, min-max normalised per task (95% bootstrap CI)")
-    figure.suptitle("Best mean evaluation reward")
-    return [_write_csv(out_dir / "aggregate.csv", rows), _save(figure, out_dir / "aggregate.png")]
+def _legend_below(figure, variants: list[str], colours: dict[str, str]) -> None:
+    from matplotlib.lines import Line2D
+
+    handles = [Line2D([], [], color=colours[variant], marker="o", markersize=4) for variant in variants]
+    figure.legend(handles, variants, loc="lower center", ncol=len(variants), frameon=False)
 
 
-def _write_curves(rows: list[dict], env: str, out_dir: Path) -> list[Path]:
-    figure, axes = _pyplot().subplots(figsize=(6.4, 4.2))
-    for variant in dict.fromkeys(row["variant"] for row in rows):
-        curve = [row for row in rows if row["variant"] == variant]
-        timesteps = [row["timestep"] for row in curve]
-        mean, std = np.array([row["mean"] for row in curve]), np.array([row["std"] for row in curve])
-        label = f"{variant} ({_count(curve[0]['n_seeds'], 'seed')})"
-        (line,) = axes.plot(timesteps, mean, marker="o", markersize=3, label=label)
-        axes.fill_between(timesteps, mean - std, mean + std, color=line.get_color(), alpha=0.2)
-    axes.set_xlabel("environment steps")
-    axes.set_ylabel("mean evaluation reward (± std over seeds)")
-    axes.set_title(env)
-    axes.grid(alpha=0.3)
-    axes.legend()
-    name = f"curves_{_slug(env)}"
-    return [_save(figure, out_dir / f"{name}.png"), _write_csv(out_dir / f"{name}.csv", rows)]
+def _colours(variants: list[str]) -> dict[str, str]:
+    """One colour per variant, the same in every panel and figure of a report."""
+    cycle = _pyplot().rcParams["axes.prop_cycle"].by_key()["color"]
+    return {variant: cycle[i % len(cycle)] for i, variant in enumerate(variants)}
 
 
-def _write_qbias(rows: list[dict], out_dir: Path) -> list[Path]:
-    written = []
-    for env in dict.fromkeys(row["env"] for row in rows):
-        figure, (raw, normalized) = _pyplot().subplots(1, 2, figsize=(10, 4))
-        for variant in dict.fromkeys(row["variant"] for row in rows if row["env"] == env):
-            curve = [row for row in rows if row["env"] == env and row["variant"] == variant]
+def _seed_counts(rows: list[dict], key: str = "n_seeds") -> str:
+    counts = {row["variant"]: row[key] for row in rows}
+    return ", ".join(f"{variant} {n}" for variant, n in counts.items())
+
+
+def _write_curves(rows: list[dict], variants: list[str], out_dir: Path) -> list[Path]:
+    """``curves.png``: a panel per task, mean ± sample std over seeds of the mean evaluation reward."""
+    envs = list(dict.fromkeys(row["env"] for row in rows))
+    colours = _colours(variants)
+    figure, panels = _panels(len(envs), 3, 4.6, 3.4)
+    for axes, env in zip(panels, envs):
+        in_env = [row for row in rows if row["env"] == env]
+        for variant in dict.fromkeys(row["variant"] for row in in_env):
+            curve = [row for row in in_env if row["variant"] == variant]
             timesteps = [row["timestep"] for row in curve]
-            for axes, key in ((raw, "bias"), (normalized, "normalized")):
+            mean, std = np.array([row["mean"] for row in curve]), np.array([row["std"] for row in curve])
+            axes.plot(timesteps, mean, color=colours[variant], linewidth=1.2)
+            axes.fill_between(timesteps, mean - std, mean + std, color=colours[variant], alpha=0.15)
+        axes.set_title(f"{env}\nseeds: {_seed_counts(in_env)}", fontsize=9)
+        axes.set_xlabel("environment steps", fontsize=8)
+        axes.set_ylabel("mean evaluation reward", fontsize=8)
+        axes.tick_params(labelsize=7)
+        axes.grid(alpha=0.3)
+    _legend_below(figure, [variant for variant in variants if any(row["variant"] == variant for row in rows)], colours)
+    figure.suptitle("Learning curves: mean ± sample std over seeds", fontsize=11)
+    return [_save(figure, out_dir / "curves.png", legend_space=0.05), _write_csv(out_dir / "curves.csv", rows)]
+
+
+def _limits_without_the_first(axes, series: list[np.ndarray]) -> None:
+    """Fit the y axis to every point but the first measurement, where that one lies far outside the rest: an
+    untrained critic's early bias (Pendulum's at 2k steps) would flatten every later point."""
+    later = np.concatenate([values[1:] for values in series if len(values) > 1] or [np.zeros(0)])
+    first = np.array([values[0] for values in series if len(values)])
+    later, first = later[np.isfinite(later)], first[np.isfinite(first)]
+    if not later.size or not first.size:
+        return
+    low, high = later.min(), later.max()
+    margin = 0.1 * max(high - low, 1e-6)
+    reach = 1.5 * (high - low + margin)
+    if first.min() < low - reach or first.max() > high + reach:
+        axes.set_ylim(low - margin, high + margin)
+        axes.annotate("first measurement off the axis (see qbias.csv)", (0.02, 0.02), xycoords="axes fraction", fontsize=7)
+
+
+def _write_qbias(rows: list[dict], variants: list[str], out_dir: Path) -> list[Path]:
+    """``qbias.png``: per task (rows), the REDQ-normalised bias in the critic's units (left) and the bias in the
+    task's units (right), mean ± sample std over seeds."""
+    envs = list(dict.fromkeys(row["env"] for row in rows))
+    colours = _colours(variants)
+    figure, panels = _pyplot().subplots(len(envs), 2, figsize=(10, 2.8 * len(envs)), squeeze=False)
+    for (critic, task), env in zip(panels, envs):
+        in_env = [row for row in rows if row["env"] == env]
+        for axes, key, n_key in ((critic, "redq", "n_redq"), (task, "task_units", "n_task_units")):
+            shown = []
+            for variant in dict.fromkeys(row["variant"] for row in in_env):
+                curve = [row for row in in_env if row["variant"] == variant and row[n_key]]
+                if not curve:
+                    continue
+                timesteps = [row["timestep"] for row in curve]
                 mean = np.array([row[f"{key}_mean"] for row in curve])
-                std = np.array([row[f"{key}_std"] for row in curve])
-                (line,) = axes.plot(timesteps, mean, label=f"{variant} ({_count(curve[0]['n_seeds'], 'seed')})")
-                axes.fill_between(timesteps, mean - std, mean + std, color=line.get_color(), alpha=0.2)
-        raw.set_title(f"{env}: Q(s, a) - Monte-Carlo return")
-        normalized.set_title("bias / max(|MC return|, 10)")
-        for axes in (raw, normalized):
+                std = np.nan_to_num(np.array([row[f"{key}_std"] for row in curve]))
+                axes.plot(timesteps, mean, color=colours[variant], marker="o", markersize=3)
+                axes.fill_between(timesteps, mean - std, mean + std, color=colours[variant], alpha=0.15)
+                shown += [mean - std, mean + std]
+            _limits_without_the_first(axes, shown)
+            if not shown:
+                axes.text(0.5, 0.5, "no run logged this measure", ha="center", va="center", transform=axes.transAxes)
+                axes.set_yticks([])
             axes.axhline(0, color="black", linewidth=0.8)
-            axes.set_xlabel("environment steps")
             axes.grid(alpha=0.3)
-        raw.legend()
-        written.append(_save(figure, out_dir / f"qbias_{_slug(env)}.png"))
-    return [*written, _write_csv(out_dir / "qbias.csv", rows)]
+            axes.tick_params(labelsize=7)
+            counts = _seed_counts([row for row in in_env if row[n_key]], n_key)
+            axes.set_title(f"{env}, seeds: {counts or 'none'}", fontsize=9)
+        critic.set_ylabel("(Q - G) / mean |G|, critic's units", fontsize=8)
+        task.set_ylabel("Q / factor - G_task, task's units", fontsize=8)
+    for axes in panels[-1]:
+        axes.set_xlabel("environment steps", fontsize=8)
+    _legend_below(figure, [variant for variant in variants if any(row["variant"] == variant for row in rows)], colours)
+    return [_save(figure, out_dir / "qbias.png", legend_space=0.04), _write_csv(out_dir / "qbias.csv", rows)]
+
+
+def _interval_panel(axes, labels: list[str], centre: list[float], low: list[float], high: list[float], title: str) -> None:
+    y = np.arange(len(labels))[::-1]
+    centre_array = np.array(centre)
+    errors = [np.nan_to_num(centre_array - np.array(low)), np.nan_to_num(np.array(high) - centre_array)]
+    axes.errorbar(centre_array, y, xerr=errors, fmt="o", capsize=4)
+    axes.set_yticks(y, labels)
+    axes.set_xlim(-0.05, 1.05)
+    axes.set_title(title, fontsize=10)
+    axes.grid(alpha=0.3, axis="x")
+
+
+def _write_statistics(finals: dict, variants: list[str], out_dir: Path, reps: int, seed: int) -> tuple[list[Path], str]:
+    """rliable's IQM, probability of improvement and performance profiles over the pool of the paper's tasks, and
+    the per-task differences (:mod:`sb3_ersac.study.stats`); returns the files and the summary's section."""
+    from sb3_ersac.study import stats
+
+    written: list[Path] = []
+    lines: list[str] = []
+    envs = [env for env in stats.PAPER_TASKS if any(key[0] == env for key in finals)]
+    differences = stats.difference_rows(finals, envs)
+    if differences:
+        written.append(_write_csv(out_dir / "differences.csv", differences))
+        table = ["| Task | difference | runs | mean difference | 95% CI | p |", "|---|---|---|---|---|---|"]
+        for row in differences:
+            interval = "–" if np.isnan(row["ci_low"]) else f"[{row['ci_low']:+.1f}, {row['ci_high']:+.1f}]"
+            p_value = "–" if np.isnan(row["p_value"]) else f"{row['p_value']:.3f}"
+            pair, runs = f"{row['x']} - {row['y']}", f"{row['n_x']} vs {row['n_y']}"
+            table.append(f"| {row['env']} | {pair} | {runs} | {row['difference']:+.1f} | {interval} | {p_value} |")
+        (out_dir / "differences.md").write_text("\n".join(table) + "\n")
+        written.append(out_dir / "differences.md")
+        lines += ["## Per task: differences of final performance (Welch's t-test, two-sided; CI of the difference)", ""]
+        lines += ["No interval or p-value where a side has fewer than 2 runs.", "", (out_dir / "differences.md").read_text()]
+    pool = stats.score_pool(finals, [variant for variant in stats.POOLED_VARIANTS if variant in variants], envs)
+    if pool is None:
+        return written, "\n".join(lines)
+    iqm = stats.iqm_rows(pool, reps, seed)
+    improvement = stats.improvement_rows(pool, reps=reps, seed=seed)
+    profiles = stats.profile_rows(pool, reps=reps, seed=seed)
+    written += [_write_csv(out_dir / "aggregate.csv", iqm), _write_csv(out_dir / "profiles.csv", profiles)]
+    if improvement:
+        written.append(_write_csv(out_dir / "improvement.csv", improvement))
+    pool_text = f"{', '.join(pool.envs)}; seeds {_seeds_label(' '.join(map(str, pool.seeds)))}"
+    lines += ["## Aggregates over tasks (rliable: stratified bootstrap, 95% percentile CIs)", ""]
+    lines += [f"Pool: {pool_text}. Final performance min-max normalised per task over the pool's runs.", ""]
+    lines += ["| variant | IQM | 95% CI |", "|---|---|---|"]
+    lines += [f"| {row['variant']} | {row['iqm']:.2f} | [{row['ci_low']:.2f}, {row['ci_high']:.2f}] |" for row in iqm]
+    if improvement:
+        lines += ["", "| P(X > Y) | probability | 95% CI |", "|---|---|---|"]
+        lines += [
+            f"| {row['x']} > {row['y']} | {row['probability']:.2f} | [{row['ci_low']:.2f}, {row['ci_high']:.2f}] |"
+            for row in improvement
+        ]
+    lines.append("")
+
+    figure, (left, right) = _pyplot().subplots(1, 2, figsize=(10, 0.5 * max(len(iqm), len(improvement), 2) + 1.6))
+    _interval_panel(left, [row["variant"] for row in iqm], [row["iqm"] for row in iqm], [row["ci_low"] for row in iqm],
+                    [row["ci_high"] for row in iqm], "IQM of normalised final performance")  # fmt: skip
+    left.set_xlabel(f"pool: {len(pool.envs)} tasks x {len(pool.seeds)} seeds", fontsize=8)
+    if improvement:
+        _interval_panel(right, [f"{row['x']} > {row['y']}" for row in improvement],
+                        [row["probability"] for row in improvement], [row["ci_low"] for row in improvement],
+                        [row["ci_high"] for row in improvement], "Probability of improvement")  # fmt: skip
+        right.axvline(0.5, color="black", linewidth=0.8)
+    else:
+        right.set_visible(False)
+    written.append(_save(figure, out_dir / "aggregate.png"))
+
+    colours = _colours(variants)
+    figure, axes = _pyplot().subplots(figsize=(6.4, 4.2))
+    for variant in pool.scores:
+        curve = [row for row in profiles if row["variant"] == variant]
+        taus = [row["tau"] for row in curve]
+        axes.plot(taus, [row["fraction"] for row in curve], color=colours[variant], label=variant)
+        axes.fill_between(taus, [row["ci_low"] for row in curve], [row["ci_high"] for row in curve],
+                          color=colours[variant], alpha=0.15)  # fmt: skip
+    axes.set_xlabel("normalised final performance tau")
+    axes.set_ylabel("fraction of runs with score > tau")
+    axes.set_title(f"Performance profiles ({len(pool.envs)} tasks x {len(pool.seeds)} seeds)", fontsize=10)
+    axes.grid(alpha=0.3)
+    axes.legend(loc="lower left")
+    written.append(_save(figure, out_dir / "profiles.png"))
+    return written, "\n".join(lines)
 
 
 def _write_eta_ablation(rows: list[dict], out_dir: Path) -> list[Path]:
@@ -595,9 +696,9 @@ def run_rows(runs: list[StudyRun]) -> list[dict]:
 
 
 def _write_summary(
-    runs: list[StudyRun], aggregate: list[dict], written: list[Path], out_dir: Path, left_out: Sequence[StudyRun] = ()
+    runs: list[StudyRun], statistics: str, written: list[Path], out_dir: Path, left_out: Sequence[StudyRun] = ()
 ) -> Path:
-    """``summary.md``: the table, the pooled IQM and the figures in one page, with what the runs cost."""
+    """``summary.md``: the tables, the aggregates and the figures in one page, with what the runs cost."""
     lines = ["# Study summary", ""]
     lines += [f"{len(runs)} finished runs; {sum(run.info.get('wall_s') or 0 for run in runs) / 3600:.1f} h of run wall time"]
     lines += ["(summed over runs, which ran in parallel). Written by `python -m sb3_ersac.study report`.", ""]
@@ -607,25 +708,25 @@ def _write_summary(
     spread = "mean ± sample std over seeds, ddof=1"
     lines += [f"## Final performance: mean evaluation reward over the last {FINAL_EVALUATIONS} evaluations ({spread})", ""]
     lines += [(out_dir / "table_final.md").read_text(), ""]
+    if statistics:
+        lines += [statistics, ""]
     lines += [f"## Mean evaluation reward over the whole curve, the area under it ({spread})", ""]
     lines += [(out_dir / "table_curve_mean.md").read_text(), ""]
     lines += [f"## Best mean evaluation reward, the paper's metric ({spread})", "", (out_dir / "table.md").read_text(), ""]
     if out_dir / "qbias_final.md" in written:  # not a stale file of an earlier report
-        lines += [f"## Q-value bias at the last measurement: Q - Monte-Carlo return ({spread})", ""]
-        lines += ["In brackets: normalised by max(|MC return|, 10).", "", (out_dir / "qbias_final.md").read_text(), ""]
+        lines += ["## Q-value bias at the last measurement, in the critic's units (REDQ-normalised)", ""]
+        lines += ["`(Q - G) / mean |G|`, G the return of the reward the critic learns: mean ± sample std over seeds;"]
+        lines += ["in brackets the mean over seeds of the per-state std; then the seeds and the step.", ""]
+        lines += [(out_dir / "qbias_final.md").read_text(), ""]
+        lines += ["## Q-value bias at the last measurement, in the task's units (labelled: mostly the reward factor)", ""]
+        lines += ["`Q / factor - G_task`: mean ± sample std over seeds.", ""]
+        lines += [(out_dir / "qbias_final_task.md").read_text(), ""]
     if out_dir / "eta_ablation.md" in written:
         lines += ["## Eta ablation: best mean evaluation reward (mean ± sample std over the seeds every eta has)", ""]
         lines += [(out_dir / "eta_ablation.md").read_text(), ""]
         lines += ["## Eta ablation: mean evaluation reward over the whole curve (same seeds)", ""]
         lines += [(out_dir / "eta_ablation_curve_mean.md").read_text(), ""]
-    lines += ["## IQM of min-max normalised scores (95% bootstrap CI)", ""]
-    lines += ["Pooled over the tasks run with the same variants, then per task; no interval from one run.", ""]
-    lines += ["| tasks | variant | runs | IQM | 95% CI |", "|---|---|---|---|---|"]
-    for row in aggregate:
-        interval = "–" if np.isnan(row["ci_low"]) else f"[{row['ci_low']:.2f}, {row['ci_high']:.2f}]"
-        task = row["task"].replace("+", " + ")
-        lines.append(f"| {task} | {row['variant']} | {row['n_runs']} | {row['iqm']:.2f} | {interval} |")
-    lines += ["", "## Figures", ""]
+    lines += ["## Figures", ""]
     lines += [f"![{path.stem}]({path.name})" for path in written if path.suffix == ".png"]
     path = out_dir / "summary.md"
     path.write_text("\n".join(lines) + "\n")
@@ -643,9 +744,10 @@ def write_report(
 ) -> list[Path]:
     """Write the report of ``study_dir`` into ``out_dir`` and return the paths written (a file whose data is absent
     is not written). ``main_variants``: Table 1's columns in order, default :data:`MAIN_VARIANTS` present.
+    ``bootstrap_samples`` and ``seed``: rliable's bootstrap replications and their random state.
     ``only_seeds``: report these seeds' runs only, e.g. the seeds every variant has finished while a study runs.
-    ``matched_seeds``: per task, Table 1, the curves, the Q bias and the IQM use only the seeds every variant of
-    the task has (:func:`matched_seed_runs`); the runs left out are named in ``summary.md`` and stay in ``runs.csv``."""
+    ``matched_seeds``: per task, Table 1, the curves, the Q bias and the aggregates use only the seeds every variant
+    of the task has (:func:`matched_seed_runs`); the runs left out are named in ``summary.md`` and stay in ``runs.csv``."""
     runs = load_study(study_dir)
     if only_seeds is not None:
         wanted = set(only_seeds)
@@ -665,36 +767,38 @@ def write_report(
     for run in left_out:
         print(f"left out of the tables: {run.variant} {run.env} seed {run.seed} (not every variant has this seed)")
     written: list[Path] = []
-    aggregate: list[dict] = []
+    statistics = ""
     if main:
-        aggregate = aggregate_rows(main, variants, bootstrap_samples, seed)
-        written += _write_main(main, variants, aggregate, out_dir)
+        written += _write_main(main, variants, out_dir)
+        finals = {(run.env, run.variant, run.seed): run.final for run in main}
+        stats_written, statistics = _write_statistics(finals, variants, out_dir, bootstrap_samples, seed)
+        written += stats_written
     written += _write_ablation_files(eta_ablation_rows(runs), out_dir)
     if runs:
         written.append(_write_csv(out_dir / "runs.csv", run_rows(runs)))
     if main:
-        written.append(_write_summary(runs, aggregate, written, out_dir, left_out))
+        written.append(_write_summary(runs, statistics, written, out_dir, left_out))
     for path in written:
         print(f"wrote {path}")
     return written
 
 
-def _write_main(main: list[StudyRun], variants: list[str], aggregate: list[dict], out_dir: Path) -> list[Path]:
-    """Table 1 (both statistics), the IQM figure, the curves per task and the Q bias of the main variants' runs."""
+def _write_main(main: list[StudyRun], variants: list[str], out_dir: Path) -> list[Path]:
+    """Table 1 (the three statistics), the curves and the Q bias of the main variants' runs."""
     rows = table_rows(main, variants)
     (out_dir / "table_final.md").write_text(format_table(rows, variants, "final_"))
     (out_dir / "table.md").write_text(format_table(rows, variants))
     (out_dir / "table_curve_mean.md").write_text(format_table(rows, variants, "curve_"))
     written = [out_dir / "table_final.md", out_dir / "table.md", out_dir / "table_curve_mean.md"]
     written.append(_write_csv(out_dir / "table.csv", rows))
-    written += _write_aggregate(aggregate, out_dir)
-    for env in _envs(main):
-        written += _write_curves(curve_rows(main, variants, env), env, out_dir)
+    curves = [row for env in _envs(main) for row in curve_rows(main, variants, env)]
+    written += _write_curves(curves, variants, out_dir)
     bias = qbias_rows(main, variants)
     if bias:
-        written += _write_qbias(bias, out_dir)
+        written += _write_qbias(bias, variants, out_dir)
         (out_dir / "qbias_final.md").write_text(format_final_bias(bias, variants))
-        written.append(out_dir / "qbias_final.md")
+        (out_dir / "qbias_final_task.md").write_text(format_final_bias(bias, variants, units="task"))
+        written += [out_dir / "qbias_final.md", out_dir / "qbias_final_task.md"]
     return written
 
 
