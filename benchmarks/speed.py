@@ -1,12 +1,14 @@
-"""ERSAC vs stock SAC, time per env step, measured side by side in one run.
+"""ERSAC vs stock SAC (or another expanded algorithm vs its base), time per env step, side by side in one run.
 
     python benchmarks/speed.py                        # Hopper-v5, 100k stored transitions
+    python benchmarks/speed.py --base crossq          # ER-CrossQ vs CrossQ (also: td3, tqc)
     python benchmarks/speed.py --fill 1000000 --buffer-size 1000000
     python benchmarks/speed.py --device cuda
     python benchmarks/speed.py --retrieval-only --sizes 10000 100000 1000000   # the memory alone, per size
 
 Both agents get the same settings (paper Table 2: batch 256, 256-256 networks, lr 1e-3,
-ent_coef auto_0.1) and the same pre-filled buffer (random-action transitions of the task), so
+ent_coef auto_0.1; CrossQ: its own 2048-2048 critics and policy delay 3) and the same pre-filled
+buffer (random-action transitions of the task), so
 the memory is as full as late in training. Then they train in alternating chunks of env steps,
 so that machine drift hits both alike; the figure is env steps per second over all chunks.
 After the timed chunks it prices the parts of one env step for each agent (acting, storing the
@@ -25,11 +27,23 @@ import time
 import gymnasium as gym
 import numpy as np
 import torch as th
-from stable_baselines3 import SAC
+from stable_baselines3 import SAC, TD3
 from stable_baselines3.common.env_util import make_vec_env
 
-from sb3_ersac import ERSAC
+import sb3_ersac
 from sb3_ersac.common.memory import EpisodicMemory
+
+# --base: (base class, expanded class name in sb3_ersac, the settings of both beyond the shared ones)
+PAIRS = {
+    "sac": (lambda: SAC, "ERSAC", dict(ent_coef="auto_0.1", policy_kwargs=dict(net_arch=[256, 256]))),
+    "td3": (lambda: TD3, "ERTD3", dict(policy_kwargs=dict(net_arch=[256, 256]))),
+    "tqc": (lambda: __import__("sb3_contrib").TQC, "ERTQC", dict(policy_kwargs=dict(net_arch=[256, 256]))),
+    "crossq": (
+        lambda: __import__("sb3_contrib").CrossQ,
+        "ERCrossQ",
+        dict(policy_delay=3, policy_kwargs=dict(net_arch=dict(pi=[256, 256], qf=[2048, 2048]))),
+    ),
+}
 
 
 def random_transitions(env_id: str, n: int, seed: int) -> dict[str, np.ndarray]:
@@ -101,17 +115,24 @@ def time_parts(models: dict, batch_size: int, repeats: int = 100, rounds: int = 
 
 def train_benchmark(args: argparse.Namespace) -> dict:
     data = random_transitions(args.env, args.fill, args.seed) if args.fill else None
-    shared = dict(
-        learning_rate=1e-3,
-        buffer_size=args.buffer_size,
-        learning_starts=args.learning_starts,
-        batch_size=args.batch_size,
-        ent_coef="auto_0.1",
-        policy_kwargs=dict(net_arch=[256, 256]),
-        device=args.device,
-        seed=args.seed,
-    )
-    models = {"sac": SAC("MlpPolicy", args.env, **shared), "ersac": ERSAC("MlpPolicy", args.env, eta=args.eta, **shared)}
+    base_class, expanded_name, settings = PAIRS[args.base]
+    base, expanded = args.base, expanded_name.lower()
+
+    def shared() -> dict:  # a fresh dict for each model: SB3 writes into the policy_kwargs it is given
+        return dict(
+            learning_rate=1e-3,
+            buffer_size=args.buffer_size,
+            learning_starts=args.learning_starts,
+            batch_size=args.batch_size,
+            device=args.device,
+            seed=args.seed,
+            **{key: dict(value) if isinstance(value, dict) else value for key, value in settings.items()},
+        )
+
+    models = {
+        base: base_class()("MlpPolicy", args.env, **shared()),
+        expanded: getattr(sb3_ersac, expanded_name)("MlpPolicy", args.env, eta=args.eta, **shared()),
+    }
     fill_seconds = {name: prefill(model, data) if data else 0.0 for name, model in models.items()}
     if not args.from_scratch:
         for model in models.values():
@@ -125,7 +146,7 @@ def train_benchmark(args: argparse.Namespace) -> dict:
             seconds[name] += time.perf_counter() - start
     steps = max(1, args.steps // args.chunk) * args.chunk
     parts = time_parts(models, args.batch_size)
-    memory = models["ersac"].replay_buffer.memory
+    memory = models[expanded].replay_buffer.memory
     tensors = [t for t in vars(memory).values() if isinstance(t, th.Tensor)]
     tensors += [t for d in vars(memory).values() if isinstance(d, dict) for t in d.values() if isinstance(t, th.Tensor)]
     tensors += [t for index in memory.indexes.values() for t in vars(index).values() if isinstance(t, th.Tensor)]
@@ -140,11 +161,13 @@ def train_benchmark(args: argparse.Namespace) -> dict:
         "stored_transitions": memory.n_slots,
         "buffer_size": args.buffer_size,
         "measured_env_steps": steps,
-        "sac_steps_per_s": steps / seconds["sac"],
-        "ersac_steps_per_s": steps / seconds["ersac"],
-        "ratio": seconds["ersac"] / seconds["sac"],
-        "retrieval_ms_per_update": parts["ersac_sample_ms"] - parts["sac_sample_ms"],
-        "ersac_prefill_s": fill_seconds["ersac"],
+        "base": base,
+        "expanded": expanded,
+        f"{base}_steps_per_s": steps / seconds[base],
+        f"{expanded}_steps_per_s": steps / seconds[expanded],
+        "ratio": seconds[expanded] / seconds[base],
+        "retrieval_ms_per_update": parts[f"{expanded}_sample_ms"] - parts[f"{base}_sample_ms"],
+        "expanded_prefill_s": fill_seconds[expanded],
         "memory_mb": memory_bytes / 2**20,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         **parts,
@@ -224,6 +247,7 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, default=256)
     parser.add_argument("--learning-starts", type=int, default=1000)
     parser.add_argument("--eta", type=float, default=0.5)
+    parser.add_argument("--base", choices=sorted(PAIRS), default="sac", help="compare ER<base> with <base>")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--seed", type=int, default=0)
@@ -250,18 +274,19 @@ def main() -> None:
         f"{result['env']}, {result['stored_transitions']} stored transitions, device {result['device']}, "
         f"{result['threads']} torch thread(s), {result['measured_env_steps']} timed steps each"
     )
-    print(f"SAC   {result['sac_steps_per_s']:.1f} env steps/s   sample {result['sac_sample_ms']:.2f} ms")
-    print(f"ERSAC {result['ersac_steps_per_s']:.1f} env steps/s   sample {result['ersac_sample_ms']:.2f} ms")
-    print(f"ratio ERSAC/SAC time per env step: {result['ratio']:.3f}")
+    names = (result["base"], result["expanded"])
+    for name in names:
+        print(f"{name:<9} {result[f'{name}_steps_per_s']:.1f} env steps/s   sample {result[f'{name}_sample_ms']:.2f} ms")
+    print(f"ratio {names[1]}/{names[0]} time per env step: {result['ratio']:.3f}")
     print("ms per call          act   store  sample  gradient step (less sampling)")
-    for name in ("sac", "ersac"):
+    for name in names:
         print(
             f"  {name:<6} {result[f'{name}_act_ms']:>13.2f} {result[f'{name}_store_ms']:>7.2f} "
             f"{result[f'{name}_sample_ms']:>7.2f} {result[f'{name}_update_ms']:>8.2f}"
         )
     print(
         f"retrieval per update: {result['retrieval_ms_per_update']:.2f} ms; memory {result['memory_mb']:.1f} MB; "
-        f"peak RSS {result['peak_rss_mb']:.0f} MB; ERSAC prefill {result['ersac_prefill_s']:.1f} s"
+        f"peak RSS {result['peak_rss_mb']:.0f} MB; {names[1]} prefill {result['expanded_prefill_s']:.1f} s"
     )
 
 

@@ -27,6 +27,15 @@ def test_training_benchmark_reports_both_agents_and_their_ratio():
             assert result[f"{name}_{part}_ms"] > 0
 
 
+def test_training_benchmark_of_another_base():
+    pytest.importorskip("sb3_contrib")
+    small = ("--fill", "300", "--buffer-size", "300", "--steps", "20", "--chunk", "10", "--learning-starts", "50")
+    result = run_speed("--base", "crossq", "--env", "Pendulum-v1", *small)
+    assert (result["base"], result["expanded"]) == ("crossq", "ercrossq")
+    assert result["ratio"] == pytest.approx(result["crossq_steps_per_s"] / result["ercrossq_steps_per_s"])
+    assert result["ercrossq_sample_ms"] > 0 and result["stored_transitions"] == 300
+
+
 def test_retrieval_benchmark_reports_each_size():
     result = run_speed("--retrieval-only", "--sizes", "300", "600")
     assert set(result["sizes"]) == {"300", "600"}

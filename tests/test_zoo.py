@@ -145,8 +145,13 @@ def test_importing_rl_zoo3_registers_ersac_and_leaves_stock_algorithms_alone(ins
     assert hooked["algos"]["ersac"] == "sb3_ersac.ersac.ersac.ERSAC"
     assert hooked["samplers"]["ersac"] == hooked["converters"]["ersac"] == "sb3_ersac.zoo.hyperparams_opt"
     assert hooked["patched"] and hooked["same_dict"]
-    ours = {"ersac", "emac"}
+    ours = {"ersac", "emac", "ertd3", "ertqc", "ercrossq"}
     assert "ersac" not in stock["algos"] and not stock["patched"]
+    for algo, path in (("ertd3", "sb3_ersac.ertd3.ertd3.ERTD3"), ("ertqc", "sb3_ersac.ertqc.ertqc.ERTQC")):
+        assert hooked["algos"][algo] == path
+        assert hooked["samplers"][algo] == hooked["converters"][algo] == "sb3_ersac.zoo.hyperparams_opt"
+    # rl-zoo3 has no CrossQ search space to extend: ER-CrossQ trains, but has no -optimize sampler
+    assert hooked["algos"]["ercrossq"] == "sb3_ersac.ercrossq.ercrossq.ERCrossQ" and "ercrossq" not in hooked["samplers"]
     for key in ("algos", "samplers", "converters"):
         assert {k: v for k, v in hooked[key].items() if k not in ours} == stock[key]
     assert set(hooked["algos"]) - set(stock["algos"]) <= ours
@@ -344,7 +349,7 @@ def test_every_packaged_config_builds_and_trains_on_its_tasks(algo, task, tmp_pa
     from rl_zoo3.utils import ALGOS
 
     algorithms = register()
-    if algo in ("ersac", "emac") and algo not in algorithms:
+    if algo in ("ersac", "emac", "ertd3", "ertqc", "ercrossq") and algo not in algorithms:
         pytest.skip(f"{algo} is not importable yet")
     manager = ExperimentManager(
         argparse.Namespace(),
@@ -364,5 +369,5 @@ def test_every_packaged_config_builds_and_trains_on_its_tasks(algo, task, tmp_pa
     assert type(model) is ALGOS[algo]
     manager.learn(model)
     assert model.num_timesteps == 12 and model._n_updates > 0
-    if algo == "ersac":
+    if algo in ("ersac", "ertd3", "ertqc", "ercrossq"):
         assert model.eta == saved["eta"] and model.replay_buffer.memory.n_slots == 12

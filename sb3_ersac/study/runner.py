@@ -10,7 +10,8 @@ config of its algorithm, written to its own folder::
         run.json                            written last, atomically: the run counts only once it exists
 
 A folder without ``run.json`` is a run that was stopped half-way: it is deleted and trained again, never
-counted. Variants are the five algorithms plus two kinds of derived runs:
+counted. Variants are the algorithms of :data:`ALGORITHMS` (ERSAC, SAC, TD3, DDPG, EMAC, and ER-TD3, TQC,
+ER-TQC, CrossQ, ER-CrossQ beside their bases) plus two kinds of derived runs:
 
 * ``sac-rscale``: stock SAC whose rewards are multiplied by the mean reward scale ``|r^e| / |r|`` that the
   ERSAC run of the same env and seed saw (the control for "retrieval helps" against "a larger reward helps");
@@ -41,7 +42,12 @@ from sb3_ersac.common.callbacks import read_csv_log
 from sb3_ersac.study.report import find_runs
 from sb3_ersac.zoo import hyperparams_path
 
-ALGORITHMS = ("ersac", "sac", "td3", "ddpg", "emac")
+ALGORITHMS = ("ersac", "sac", "td3", "ddpg", "emac", "ertd3", "tqc", "ertqc", "crossq", "ercrossq")
+# The algorithms with ERSAC's episodic expansion: they log <algo>/reward_scale and read eta from <algo>.yml.
+EXPANDED = ("ersac", "ertd3", "ertqc", "ercrossq")
+# The Q-bias callback measures SAC- and TD3-family critics only (TQC's quantiles and CrossQ's batch
+# renormalised critics are not measured; their runs have no bias rows).
+MEASURED_BIAS = ("ersac", "sac", "td3", "ddpg", "emac", "ertd3")
 CODE_ROOT = Path(__file__).resolve().parents[2]  # the folder that holds the sb3_ersac package
 CONTROL = "sac-rscale"
 ETA_PREFIX = "ersac-eta"
@@ -103,9 +109,9 @@ class RunSpec:
     def eta(self) -> float | None:
         """The effective eta of an ERSAC-family run (the override, else the packaged config's)."""
         algo, override = parse_variant(self.variant)
-        if algo != "ersac":
+        if algo not in EXPANDED:
             return None
-        return override if override is not None else float(packaged_setting("ersac", self.env, "eta"))
+        return override if override is not None else float(packaged_setting(algo, self.env, "eta"))
 
     @property
     def label(self) -> str:
@@ -164,10 +170,11 @@ def plan(
     return specs
 
 
-def mean_reward_scale(progress_csv: Path) -> float | None:
-    """Mean of the ``ersac/reward_scale`` rows of a run's log: each row is the mean over the updates since
+def mean_reward_scale(progress_csv: Path, algo: str = "ersac") -> float | None:
+    """Mean of the ``<algo>/reward_scale`` rows of a run's log: each row is the mean over the updates since
     the previous row, and rows come at a steady interval, so their mean is the run's average factor."""
-    values = [float(row["ersac/reward_scale"]) for row in read_csv_log(progress_csv, ("ersac/reward_scale",))]
+    column = f"{algo}/reward_scale"
+    values = [float(row[column]) for row in read_csv_log(progress_csv, (column,))]
     return sum(values) / len(values) if values else None
 
 
@@ -191,10 +198,9 @@ def train_command(spec: RunSpec, study_dir: Path, extra_params: Sequence[str], c
     bias_kwargs: dict[str, float] = {"eval_freq": spec.bias_freq}
     if control_scale is not None:
         bias_kwargs["reward_scale"] = control_scale
-    callbacks = [
-        {"sb3_ersac.common.callbacks.CSVLogCallback": {"folder": str(folder)}},
-        {"sb3_ersac.common.callbacks.QBiasCallback": bias_kwargs},
-    ]
+    callbacks: list[dict] = [{"sb3_ersac.common.callbacks.CSVLogCallback": {"folder": str(folder)}}]
+    if spec.algo in MEASURED_BIAS:
+        callbacks.append({"sb3_ersac.common.callbacks.QBiasCallback": bias_kwargs})
     params = [f"callback:{callbacks!r}"]
     _, eta = parse_variant(spec.variant)
     if eta is not None:
@@ -226,7 +232,7 @@ def _write_run_info(
         "eval_episodes": spec.eval_episodes,
         "bias_freq": spec.bias_freq,
         "eta": spec.eta,
-        "reward_scale": mean_reward_scale(folder / "progress.csv") if spec.algo == "ersac" else None,
+        "reward_scale": mean_reward_scale(folder / "progress.csv", spec.algo) if spec.algo in EXPANDED else None,
         "control_scale": control_scale,
         "best_mean_reward": evaluations[-1].best_mean_reward,
         "wall_s": round(wall_s, 1),

@@ -8,7 +8,8 @@ matching module; :func:`register` does the same explicitly (``python -m sb3_ersa
 
 What changes in rl-zoo3, and only for sb3-ersac's algorithms:
 
-- ``ALGOS["ersac"]`` (and ``ALGOS["emac"]`` once :mod:`sb3_ersac.emac` exists);
+- ``ALGOS["ersac"]``, ``ALGOS["emac"]``, ``ALGOS["ertd3"]`` and, with sb3-contrib, ``ALGOS["ertqc"]`` and
+  ``ALGOS["ercrossq"]``;
 - their optuna samplers and converters (:mod:`sb3_ersac.zoo.hyperparams_opt`);
 - ``ExperimentManager``: with no ``--conf-file`` their config is sb3-ersac's packaged
   ``hyperparams/<algo>.yml``; with ``-optimize`` (or ``--trial-id``) and no ``--storage`` the study lives
@@ -54,6 +55,9 @@ __all__ = [
 ZOO_ALGOS: dict[str, tuple[str, str]] = {
     "ersac": ("sb3_ersac.ersac", "ERSAC"),
     "emac": ("sb3_ersac.emac", "EMAC"),
+    "ertd3": ("sb3_ersac.ertd3", "ERTD3"),
+    "ertqc": ("sb3_ersac.ertqc", "ERTQC"),
+    "ercrossq": ("sb3_ersac.ercrossq", "ERCrossQ"),
 }
 
 _PATCHED = "_sb3_ersac_patched"

@@ -2,9 +2,10 @@
 
 ERSAC searches SAC's space (rl-zoo3's ``sample_sac_params``: gamma, batch size, learning rate,
 train frequency, tau, network size) plus ``eta``, ``n_neighbors``, ``trajectory_length`` and
-``key_dim``. EMAC gets the space of the algorithm it derives from (TD3's, with its action noise;
-SAC's for a SAC subclass) plus whichever memory parameters of :data:`MEMORY_PARAMETERS` its
-constructor accepts (``alpha``, ``n_neighbors``, ``key_dim``, ``return_priority``).
+``key_dim``. EMAC, ER-TD3 and ER-TQC get the space of the algorithm they derive from (TD3's, with its
+action noise; TQC's; SAC's for a SAC subclass) plus whichever memory parameters of
+:data:`MEMORY_PARAMETERS` their constructor accepts (EMAC: ``alpha``, ``n_neighbors``, ``key_dim``,
+``return_priority``; ER-TD3 and ER-TQC: ERSAC's four). ER-CrossQ has no sampler: rl-zoo3 has no CrossQ space.
 
 rl-zoo3 is imported inside the functions: this module is loaded while rl-zoo3 itself is importing.
 """
@@ -56,17 +57,26 @@ def convert_params(sampled_params: dict[str, Any]) -> dict[str, Any]:
     return convert_offpolicy_params(sampled_params)
 
 
-def make_sampler(algorithm: type) -> Sampler | None:
-    """A sampler for an off-policy algorithm of sb3-ersac (EMAC): its base algorithm's space plus its memory parameters."""
+def _base_sampler_name(algorithm: type) -> str | None:
+    """rl-zoo3's sampler of the algorithm ``algorithm`` derives from; None where rl-zoo3 has none (CrossQ)."""
     from stable_baselines3 import DDPG, SAC, TD3
 
     if issubclass(algorithm, SAC):
-        base_name = "sample_sac_params"
-    elif issubclass(algorithm, (TD3, DDPG)):
-        base_name = "sample_td3_params"
-    else:
+        return "sample_sac_params"
+    if issubclass(algorithm, (TD3, DDPG)):
+        return "sample_td3_params"
+    if any(base.__name__ == "TQC" and base.__module__.startswith("sb3_contrib") for base in algorithm.__mro__):
+        return "sample_tqc_params"
+    return None
+
+
+def make_sampler(algorithm: type) -> Sampler | None:
+    """A sampler for an off-policy algorithm of sb3-ersac (EMAC, ER-TD3, ER-TQC): its base algorithm's space plus
+    its memory parameters. None for ER-CrossQ: rl-zoo3 has no CrossQ search space to start from."""
+    base_name = _base_sampler_name(algorithm)
+    if base_name is None:
         return None
-    accepted = [name for name in MEMORY_PARAMETERS if name in inspect.signature(algorithm.__init__).parameters]
+    accepted = [name for name in MEMORY_PARAMETERS if name in inspect.signature(algorithm).parameters]
 
     def sampler(trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
         import rl_zoo3.hyperparams_opt
@@ -80,7 +90,10 @@ def make_sampler(algorithm: type) -> Sampler | None:
     return sampler
 
 
-CONVERTERS: dict[str, Callable[[dict[str, Any]], dict[str, Any]]] = {"ersac": convert_params, "emac": convert_params}
+# --trial-id: every algorithm of sb3-ersac is off-policy, so rl-zoo3's off-policy converter serves them all.
+CONVERTERS: dict[str, Callable[[dict[str, Any]], dict[str, Any]]] = {
+    name: convert_params for name in ("ersac", "emac", "ertd3", "ertqc", "ercrossq")
+}
 
 
 def samplers(algorithms: dict[str, type]) -> dict[str, Sampler]:

@@ -1,0 +1,3 @@
+from sb3_ersac.ercrossq.ercrossq import ERCrossQ
+
+__all__ = ["ERCrossQ"]

@@ -1,0 +1,3 @@
+from sb3_ersac.ertqc.ertqc import ERTQC
+
+__all__ = ["ERTQC"]
