@@ -92,6 +92,7 @@ def test_every_expected_file_is_written(study):
         "qbias.png",
         "qbias_final.md",
         "qbias_final_task.md",
+        "statistics.md",
         "eta_ablation.csv",
         "eta_ablation.png",
         "eta_ablation.md",

@@ -610,11 +610,14 @@ def _write_statistics(finals: dict, variants: list[str], out_dir: Path, reps: in
             table.append(f"| {row['env']} | {pair} | {runs} | {row['difference']:+.1f} | {interval} | {p_value} |")
         (out_dir / "differences.md").write_text("\n".join(table) + "\n")
         written.append(out_dir / "differences.md")
-        lines += ["## Per task: differences of final performance (Welch's t-test, two-sided; CI of the difference)", ""]
+        lines += ["### Per task: differences of final performance (Welch's t-test, two-sided; CI of the difference)", ""]
         lines += ["No interval or p-value where a side has fewer than 2 runs.", "", (out_dir / "differences.md").read_text()]
     pool = stats.score_pool(finals, [variant for variant in stats.POOLED_VARIANTS if variant in variants], envs)
     if pool is None:
-        return written, "\n".join(lines)
+        lines += ["### Aggregates over tasks", ""]
+        lines += ["None yet: ERSAC, SAC and the control share fewer than 2 seeds on any of the paper's tasks.", ""]
+        (out_dir / "statistics.md").write_text("\n".join(lines))
+        return [*written, out_dir / "statistics.md"], "\n".join(lines)
     iqm = stats.iqm_rows(pool, reps, seed)
     improvement = stats.improvement_rows(pool, reps=reps, seed=seed)
     profiles = stats.profile_rows(pool, reps=reps, seed=seed)
@@ -622,7 +625,7 @@ def _write_statistics(finals: dict, variants: list[str], out_dir: Path, reps: in
     if improvement:
         written.append(_write_csv(out_dir / "improvement.csv", improvement))
     pool_text = f"{', '.join(pool.envs)}; seeds {_seeds_label(' '.join(map(str, pool.seeds)))}"
-    lines += ["## Aggregates over tasks (rliable: stratified bootstrap, 95% percentile CIs)", ""]
+    lines += ["### Aggregates over tasks (rliable: stratified bootstrap, 95% percentile CIs)", ""]
     lines += [f"Pool: {pool_text}. Final performance min-max normalised per task over the pool's runs.", ""]
     lines += ["| variant | IQM | 95% CI |", "|---|---|---|"]
     lines += [f"| {row['variant']} | {row['iqm']:.2f} | [{row['ci_low']:.2f}, {row['ci_high']:.2f}] |" for row in iqm]
@@ -633,6 +636,8 @@ def _write_statistics(finals: dict, variants: list[str], out_dir: Path, reps: in
             for row in improvement
         ]
     lines.append("")
+    (out_dir / "statistics.md").write_text("\n".join(lines))
+    written.append(out_dir / "statistics.md")
 
     figure, (left, right) = _pyplot().subplots(1, 2, figsize=(10, 0.5 * max(len(iqm), len(improvement), 2) + 1.6))
     _interval_panel(left, [row["variant"] for row in iqm], [row["iqm"] for row in iqm], [row["ci_low"] for row in iqm],
