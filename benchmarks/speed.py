@@ -1,7 +1,7 @@
 """ERSAC vs stock SAC (or another expanded algorithm vs its base), time per env step, side by side in one run.
 
     python benchmarks/speed.py                        # Hopper-v5, 100k stored transitions
-    python benchmarks/speed.py --base crossq          # ER-CrossQ vs CrossQ (also: td3, tqc)
+    python benchmarks/speed.py --base crossq --steps 60 --chunk 30 --part-repeats 5   # ER-CrossQ vs CrossQ (also td3, tqc)
     python benchmarks/speed.py --fill 1000000 --buffer-size 1000000
     python benchmarks/speed.py --device cuda
     python benchmarks/speed.py --retrieval-only --sizes 10000 100000 1000000   # the memory alone, per size
@@ -145,7 +145,7 @@ def train_benchmark(args: argparse.Namespace) -> dict:
             model.learn(args.chunk, reset_num_timesteps=False)
             seconds[name] += time.perf_counter() - start
     steps = max(1, args.steps // args.chunk) * args.chunk
-    parts = time_parts(models, args.batch_size)
+    parts = time_parts(models, args.batch_size, repeats=args.part_repeats)
     memory = models[expanded].replay_buffer.memory
     tensors = [t for t in vars(memory).values() if isinstance(t, th.Tensor)]
     tensors += [t for d in vars(memory).values() if isinstance(d, dict) for t in d.values() if isinstance(t, th.Tensor)]
@@ -248,6 +248,9 @@ def main() -> None:
     parser.add_argument("--learning-starts", type=int, default=1000)
     parser.add_argument("--eta", type=float, default=0.5)
     parser.add_argument("--base", choices=sorted(PAIRS), default="sac", help="compare ER<base> with <base>")
+    parser.add_argument(
+        "--part-repeats", type=int, default=100, help="calls per round when pricing the parts (CrossQ's 2048-wide critics: 5)"
+    )
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--seed", type=int, default=0)

@@ -30,6 +30,7 @@ def test_training_benchmark_reports_both_agents_and_their_ratio():
 def test_training_benchmark_of_another_base():
     pytest.importorskip("sb3_contrib")
     small = ("--fill", "300", "--buffer-size", "300", "--steps", "20", "--chunk", "10", "--learning-starts", "50")
+    small += ("--part-repeats", "3")
     result = run_speed("--base", "crossq", "--env", "Pendulum-v1", *small)
     assert (result["base"], result["expanded"]) == ("crossq", "ercrossq")
     assert result["ratio"] == pytest.approx(result["crossq_steps_per_s"] / result["ercrossq_steps_per_s"])

@@ -26,7 +26,7 @@ import yaml
 from sb3_ersac.common.callbacks import read_csv_log
 
 # Table 1's columns, in this order; the other variants (ablations) only appear in their own figures.
-MAIN_VARIANTS = ("ersac", "sac", "sac-rscale", "td3", "ddpg", "emac")
+MAIN_VARIANTS = ("ersac", "sac", "sac-rscale", "td3", "ddpg", "emac", "ertd3", "tqc", "ertqc", "crossq", "ercrossq")
 # Final performance is the mean over this many last evaluations (DESIGN.md section 8).
 FINAL_EVALUATIONS = 10
 
