@@ -1,6 +1,8 @@
 """Q-bias and CSV callbacks: the Monte-Carlo returns by hand, zero bias for an exact critic, real short runs."""
 
 import csv
+import importlib
+import importlib.util
 
 import gymnasium as gym
 import numpy as np
@@ -8,7 +10,7 @@ import pytest
 import torch as th
 from stable_baselines3 import DDPG, SAC, TD3
 
-from sb3_ersac import EMAC, ERSAC
+from sb3_ersac import EMAC, ERSAC, ERTD3
 from sb3_ersac.common.callbacks import (
     CSVLogCallback,
     QBiasCallback,
@@ -147,8 +149,13 @@ def test_twin_critics_use_the_minimum():
     assert measure_q_bias(model, env, n_states=8, seed=0).mean == pytest.approx(-1.0, abs=1e-5)
 
 
-@pytest.mark.parametrize("algo", [SAC, TD3, ERSAC, EMAC])
+CONTRIB = [] if importlib.util.find_spec("sb3_contrib") is None else ["TQC", "CrossQ", "ERTQC", "ERCrossQ"]
+
+
+@pytest.mark.parametrize("algo", [SAC, TD3, ERSAC, EMAC, ERTD3, *CONTRIB])
 def test_callback_logs_bias_to_the_csv(tmp_path, algo):
+    if isinstance(algo, str):  # sb3-contrib's, and their episodic versions
+        algo = getattr(importlib.import_module("sb3_ersac" if algo.startswith("ER") else "sb3_contrib"), algo)
     kwargs = {"n_neighbors": 2} if algo is ERSAC else {}
     model = algo("MlpPolicy", "Pendulum-v1", learning_starts=50, buffer_size=2000, seed=0, **kwargs)
     measuring = QBiasCallback(eval_freq=150, n_states=200, min_episodes=2)
@@ -162,8 +169,23 @@ def test_callback_logs_bias_to_the_csv(tmp_path, algo):
         assert int(row["bias/n_states"]) == 400 and int(row["bias/n_episodes"]) == 2  # Pendulum: 200-step episodes
         factor, task = float(row["bias/reward_factor"]), float(row["bias/task_return_mean"])
         assert float(row["bias/task_units_mean"]) == pytest.approx(q / factor - task, rel=1e-5, abs=1e-5)
-        assert factor > 1.0 if algo is ERSAC else factor == 1.0
+        assert factor > 1.0 if hasattr(algo, "log_prefix") else factor == 1.0  # the episodic ones learn r^e
         assert -200 * 16.3 <= mc <= 0 if algo in (TD3, EMAC) else np.isfinite(mc)
+
+
+@pytest.mark.skipif(not CONTRIB, reason="sb3-contrib is not installed")
+def test_measuring_crossq_leaves_its_batch_renormalisation_as_it_was():
+    """Measured in evaluation mode: the running statistics are read, not updated, and the mode is restored."""
+    from sb3_contrib import CrossQ
+
+    model = CrossQ("MlpPolicy", "Pendulum-v1", learning_starts=50, buffer_size=500, seed=0)
+    model.learn(100)
+    model.policy.set_training_mode(True)
+    before = {name: value.clone() for name, value in model.policy.state_dict().items()}
+    measure_q_bias(model, gym.make("Pendulum-v1"), n_states=50, seed=0)
+    assert model.policy.training
+    for name, value in model.policy.state_dict().items():
+        assert th.equal(value, before[name]), name
 
 
 def test_callback_refuses_bad_input():

@@ -11,6 +11,7 @@ import dataclasses
 import math
 import os
 from dataclasses import dataclass
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -86,16 +87,37 @@ class QBias:
         return float(np.mean(self.q_values / self.reward_factor - self.task_returns))
 
 
-def _agent(model: BaseAlgorithm) -> SAC | TD3:
-    """``model`` as the SAC- or TD3-family agent it must be; refused in one sentence otherwise."""
-    if isinstance(model, (SAC, TD3)):
+def _is_named(model: BaseAlgorithm, names: tuple[str, ...]) -> bool:
+    """Whether ``model`` derives from one of sb3-contrib's algorithms named ``names`` (an optional dependency)."""
+    return any(base.__name__ in names and base.__module__.startswith("sb3_contrib") for base in type(model).__mro__)
+
+
+def _agent(model: BaseAlgorithm) -> Any:
+    """``model`` as the actor-critic it must be: SAC's or TD3's family, or sb3-contrib's TQC or CrossQ (and the
+    episodic versions of all of them); refused in one sentence otherwise."""
+    if isinstance(model, (SAC, TD3)) or _is_named(model, ("TQC", "CrossQ")):
         return model
     raise ValueError(
-        f"Q-bias is defined for SAC- and TD3-family agents (SAC, ERSAC, TD3, DDPG, EMAC); got {type(model).__name__}."
+        "Q-bias is defined for SAC- and TD3-family agents and sb3-contrib's TQC and CrossQ (SAC, ERSAC, TD3, DDPG, "
+        f"EMAC, ERTD3, TQC, ERTQC, CrossQ, ERCrossQ); got {type(model).__name__}."
     )
 
 
-def _ent_coef(model: SAC) -> float:
+def _stochastic(agent: Any) -> bool:
+    """SAC, TQC and CrossQ: a stochastic actor and a soft critic (entropy terms in the return)."""
+    return not isinstance(agent, TD3)
+
+
+def _critic_value(agent: Any, observations: th.Tensor, actions: th.Tensor) -> th.Tensor:
+    """The critic's estimate of ``Q(s, a)``: the minimum over twin critics, as in the TD target; for TQC, whose
+    critics give quantiles ``(batch, n_critics, n_quantiles)``, their mean, as its actor loss takes it."""
+    values = agent.critic(observations, actions)
+    if isinstance(values, th.Tensor):
+        return values.mean(dim=(1, 2))
+    return th.min(th.cat(values, dim=1), dim=1).values
+
+
+def _ent_coef(model: Any) -> float:
     if model.log_ent_coef is not None:
         return float(th.exp(model.log_ent_coef.detach()).item())
     return float(model.ent_coef_tensor.item())
@@ -134,9 +156,11 @@ def measure_q_bias(
 
     The return is that of the reward the critic learns (see :class:`QBias`); ``reward_scale``: the factor the
     training env multiplies the task's reward by (a reward wrapper that ``env`` does not have).
-    SAC-family agents act stochastically and the return includes the entropy bonus (their critics estimate
-    the soft value of the stochastic policy); TD3-family agents act deterministically. Where there are several
-    critics, Q is their minimum, as in the TD target. The first ``max_steps_per_episode`` states of each
+    SAC-family agents (and TQC, CrossQ) act stochastically and the return includes the entropy bonus (their
+    critics estimate the soft value of the stochastic policy); TD3-family agents act deterministically. Where
+    there are several critics, Q is their minimum, as in the TD target; TQC's is the mean of its quantiles. The
+    networks are in evaluation mode throughout (CrossQ's batch renormalisation then uses its running statistics).
+    The first ``max_steps_per_episode`` states of each
     episode count (the return of later states is cut short by the time limit); episodes are collected until
     both ``n_states`` states and ``min_episodes`` episodes, or ``max_episodes`` episodes.
     The policy's sampling draws from a fork of torch's random state, so measuring leaves training as it was."""
@@ -144,12 +168,17 @@ def measure_q_bias(
     if not (math.isfinite(reward_scale) and reward_scale > 0):
         raise ValueError(f"reward_scale must be a positive finite number; got {reward_scale!r}.")
     devices = [agent.device] if agent.device.type == "cuda" else []
-    with th.random.fork_rng(devices=devices):
-        return _measure(agent, env, n_states, max_steps_per_episode, max_episodes, seed, min_episodes, reward_scale)
+    was_training = agent.policy.training
+    agent.policy.set_training_mode(False)
+    try:
+        with th.random.fork_rng(devices=devices):
+            return _measure(agent, env, n_states, max_steps_per_episode, max_episodes, seed, min_episodes, reward_scale)
+    finally:
+        agent.policy.set_training_mode(was_training)
 
 
 def _measure(
-    agent: SAC | TD3,
+    agent: Any,
     env: gym.Env,
     n_states: int,
     max_steps_per_episode: int,
@@ -176,7 +205,7 @@ def _measure(
             network_input = np.asarray(_policy_input(agent, observation), dtype=np.float32)
             with th.no_grad():
                 obs_tensor = th.as_tensor(network_input, device=agent.device).unsqueeze(0)
-                if isinstance(agent, SAC):
+                if _stochastic(agent):
                     action, log_prob = agent.actor.action_log_prob(obs_tensor)
                     log_probs.append(float(log_prob.item()))
                 else:
@@ -199,7 +228,7 @@ def _measure(
         with th.no_grad():
             obs_batch = th.as_tensor(np.stack(inputs[:kept]), device=agent.device)
             action_batch = th.as_tensor(np.stack(actions[:kept]), device=agent.device)
-            q = th.min(th.cat(agent.critic(obs_batch, action_batch), dim=1), dim=1).values
+            q = _critic_value(agent, obs_batch, action_batch)
         q_values.append(q.cpu().numpy().astype(np.float64))
         mc_returns.append(returns[:kept])
         task_returns.append(task_return[:kept])
@@ -208,8 +237,8 @@ def _measure(
     return QBias(np.concatenate(q_values), np.concatenate(mc_returns), n_episodes, np.concatenate(task_returns), factor)
 
 
-def _returns_to_go(agent: SAC | TD3, rewards: np.ndarray, log_probs: list[float]) -> np.ndarray:
-    if isinstance(agent, SAC):
+def _returns_to_go(agent: Any, rewards: np.ndarray, log_probs: list[float]) -> np.ndarray:
+    if _stochastic(agent):
         return soft_returns_to_go(rewards, np.array(log_probs), _ent_coef(agent), agent.gamma)
     return discounted_returns_to_go(rewards, agent.gamma)
 

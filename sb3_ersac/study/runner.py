@@ -45,9 +45,7 @@ from sb3_ersac.zoo import hyperparams_path
 ALGORITHMS = ("ersac", "sac", "td3", "ddpg", "emac", "ertd3", "tqc", "ertqc", "crossq", "ercrossq")
 # The algorithms with ERSAC's episodic expansion: they log <algo>/reward_scale and read eta from <algo>.yml.
 EXPANDED = ("ersac", "ertd3", "ertqc", "ercrossq")
-# The Q-bias callback measures SAC- and TD3-family critics only (TQC's quantiles and CrossQ's batch
-# renormalised critics are not measured; their runs have no bias rows).
-MEASURED_BIAS = ("ersac", "sac", "td3", "ddpg", "emac", "ertd3")
+
 CODE_ROOT = Path(__file__).resolve().parents[2]  # the folder that holds the sb3_ersac package
 CONTROL = "sac-rscale"
 ETA_PREFIX = "ersac-eta"
@@ -198,9 +196,10 @@ def train_command(spec: RunSpec, study_dir: Path, extra_params: Sequence[str], c
     bias_kwargs: dict[str, float] = {"eval_freq": spec.bias_freq}
     if control_scale is not None:
         bias_kwargs["reward_scale"] = control_scale
-    callbacks: list[dict] = [{"sb3_ersac.common.callbacks.CSVLogCallback": {"folder": str(folder)}}]
-    if spec.algo in MEASURED_BIAS:
-        callbacks.append({"sb3_ersac.common.callbacks.QBiasCallback": bias_kwargs})
+    callbacks = [
+        {"sb3_ersac.common.callbacks.CSVLogCallback": {"folder": str(folder)}},
+        {"sb3_ersac.common.callbacks.QBiasCallback": bias_kwargs},
+    ]
     params = [f"callback:{callbacks!r}"]
     _, eta = parse_variant(spec.variant)
     if eta is not None:
