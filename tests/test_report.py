@@ -354,3 +354,17 @@ def test_no_aggregate_from_one_shared_seed(tmp_path):
     written = {path.name for path in report.write_report(tmp_path, tmp_path / "out", bootstrap_samples=10)}
     assert "aggregate.csv" not in written and "differences.csv" in written
     assert {row["p_value"] for row in read_csv(tmp_path / "out" / "differences.csv")} == {"nan"}
+
+
+def test_a_task_with_fewer_seeds_stays_out_of_the_pool():
+    """Under way: Hopper has seeds 0-2 of every pooled variant, Walker2d seed 0 only; pooling Walker2d would leave
+    one seed, so the pool is Hopper's three."""
+    from sb3_ersac.study import stats
+
+    variants = stats.POOLED_VARIANTS
+    finals = {("Hopper-v5", variant, seed): float(seed + i) for i, variant in enumerate(variants) for seed in range(3)}
+    finals |= {("Walker2d-v5", variant, 0): 1.0 for variant in variants}
+    pool = stats.score_pool(finals, variants, stats.PAPER_TASKS)
+    assert pool.envs == ["Hopper-v5"] and pool.seeds == [0, 1, 2]
+    seed_zero = {key: value for key, value in finals.items() if key[2] == 0}
+    assert stats.score_pool(seed_zero, variants, stats.PAPER_TASKS) is None

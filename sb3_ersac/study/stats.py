@@ -48,22 +48,34 @@ class ScorePool:
 
 
 def score_pool(finals: dict[tuple[str, str, int], float], variants: Sequence[str], envs: Sequence[str]) -> ScorePool | None:
-    """The pool of ``variants`` over those of ``envs`` that all of them have run; ``finals`` maps
-    ``(env, variant, seed)`` to a run's final performance. ``None`` where no task or fewer than 2 seeds are shared."""
-    kept = [env for env in envs if all(any(key[:2] == (env, variant) for key in finals) for variant in variants)]
-    if not kept or not variants:
+    """The pool of ``variants``: the tasks of ``envs`` that all of them have run, and the seeds that every one of
+    them has on every pooled task; ``finals`` maps ``(env, variant, seed)`` to a run's final performance.
+
+    While a study is under way the tasks have different seeds: tasks are taken in order of most shared seeds
+    (then in ``envs`` order) as long as the pool keeps at least 2 seeds. ``None`` where no task has 2."""
+    shared: dict[str, set[int]] = {}
+    for env in envs:
+        seed_sets = [{seed for (e, v, seed) in finals if (e, v) == (env, variant)} for variant in variants]
+        if variants and all(seed_sets):
+            shared[env] = set.intersection(*seed_sets)
+    kept: list[str] = []
+    seeds: set[int] = set()
+    for env in sorted(shared, key=lambda env: -len(shared[env])):  # stable: envs order among ties
+        together = shared[env] if not kept else seeds & shared[env]
+        if len(together) >= 2:  # one seed gives no interval, and min-max over it ranks the variants 0 and 1
+            kept.append(env)
+            seeds = together
+    if not kept:
         return None
-    seed_sets = [{seed for (e, v, seed) in finals if (e, v) == (env, variant)} for env in kept for variant in variants]
-    seeds = sorted(set.intersection(*seed_sets))
-    if len(seeds) < 2:  # one seed gives no interval, and min-max over it ranks the variants 0 and 1
-        return None
-    raw = {variant: np.array([[finals[env, variant, seed] for env in kept] for seed in seeds]) for variant in variants}
+    kept = [env for env in envs if env in kept]
+    seeds_list = sorted(seeds)
+    raw = {variant: np.array([[finals[env, variant, seed] for env in kept] for seed in seeds_list]) for variant in variants}
     every = np.stack(list(raw.values()))  # (n_variants, n_seeds, n_envs)
     low, high = every.min(axis=(0, 1)), every.max(axis=(0, 1))
     spread = np.where(high > low, high - low, 1.0)
     # a task where every run scored the same ranks nobody: all at one half
     scores = {variant: np.where(high > low, (values - low) / spread, 0.5) for variant, values in raw.items()}
-    return ScorePool(kept, seeds, scores, low, high)
+    return ScorePool(kept, seeds_list, scores, low, high)
 
 
 def _estimates(
