@@ -117,9 +117,9 @@ def test_an_unsupported_base_is_refused_in_one_sentence():
 
 # Seed 0, one torch thread, 64-64 networks, learning_starts 500; each base's rl-zoo3 Pendulum settings where it
 # has them (TD3: lr 1e-3, gamma 0.98, Gaussian noise 0.1; TQC: lr 1e-3, with ERSAC's initial temperature 0.1).
-# Measured on the 2-core development machine with two study runs on it (mean over 10 evaluation episodes, the
-# run's wall time): ERTD3 10 000 steps -158.7 (327 s), ERTQC 6 000 steps -448.2 (219 s), ERCrossQ 5 000 steps
-# -217.0 (124 s). A random policy scores about -1200; the thresholds leave room for other machines' numerics.
+# Measured on the 2-core development machine, evaluation env seeded 1 (10 episodes): ERTD3 at 10 000 steps
+# -138.4, ERTQC at 6 000 steps -400.7 (it solves most starts, not all: std 450.7), ERCrossQ at 5 000 steps
+# -193.3. Unseeded, ERTQC's figure moved between -448 and -702 from run to run. A random policy scores about -1200.
 LEARNING = {
     ERTD3: dict(
         steps=10_000,
@@ -134,11 +134,14 @@ LEARNING = {
 @pytest.mark.slow
 @pytest.mark.parametrize("expanded", list(LEARNING), ids=lambda cls: cls.__name__)
 def test_it_learns_pendulum(expanded):
+    """Each algorithm learns: seeded training and a seeded evaluation env, so the figure is the same every run."""
     setting = LEARNING[expanded]
     model = expanded(
         "MlpPolicy", "Pendulum-v1", learning_starts=500, buffer_size=20_000, seed=0,
         policy_kwargs=dict(net_arch=[64, 64]), **setting["kwargs"],
     )  # fmt: skip
     model.learn(setting["steps"])
-    mean_reward, _ = evaluate_policy(model, Monitor(gym.make("Pendulum-v1")), n_eval_episodes=10, deterministic=True)
+    evaluation_env = Monitor(gym.make("Pendulum-v1"))
+    evaluation_env.reset(seed=1)  # the same 10 starts every run: a half-trained policy solves some and not others
+    mean_reward, _ = evaluate_policy(model, evaluation_env, n_eval_episodes=10, deterministic=True)
     assert mean_reward >= setting["threshold"], mean_reward
