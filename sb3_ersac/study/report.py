@@ -527,20 +527,19 @@ def _write_curves(rows: list[dict], variants: list[str], out_dir: Path) -> list[
     return [_save(figure, out_dir / "curves.png", legend_space=0.05), _write_csv(out_dir / "curves.csv", rows)]
 
 
-def _limits_without_the_first(axes, series: list[np.ndarray]) -> None:
-    """Fit the y axis to every point but the first measurement, where that one lies far outside the rest: an
-    untrained critic's early bias (Pendulum's at 2k steps) would flatten every later point."""
-    later = np.concatenate([values[1:] for values in series if len(values) > 1] or [np.zeros(0)])
-    first = np.array([values[0] for values in series if len(values)])
-    later, first = later[np.isfinite(later)], first[np.isfinite(first)]
-    if not later.size or not first.size:
+def _compress_early_outliers(axes, series: list[tuple[np.ndarray, np.ndarray]]) -> None:
+    """A symlog y axis, linear within the largest |mean| of the second half of training, where an earlier mean
+    lies beyond three times that: an untrained critic's early bias (Pendulum's at 2k and 4k steps) would
+    otherwise flatten every later point. ``series``: (timesteps, means) of the plotted lines."""
+    if not series:
         return
-    low, high = later.min(), later.max()
-    margin = 0.1 * max(high - low, 1e-6)
-    reach = 1.5 * (high - low + margin)
-    if first.min() < low - reach or first.max() > high + reach:
-        axes.set_ylim(low - margin, high + margin)
-        axes.annotate("first measurement off the axis (see qbias.csv)", (0.02, 0.02), xycoords="axes fraction", fontsize=7)
+    end = max(float(np.max(timesteps)) for timesteps, _ in series)
+    late = np.concatenate([np.abs(means[np.asarray(timesteps) >= end / 2]) for timesteps, means in series])
+    every = np.concatenate([np.abs(means) for _, means in series])
+    late, every = late[np.isfinite(late)], every[np.isfinite(every)]
+    if late.size and every.size and every.max() > 3 * max(late.max(), 1e-9):
+        axes.set_yscale("symlog", linthresh=float(late.max()))
+        axes.annotate(f"symlog axis, linear within ±{late.max():.3g}", (0.02, 0.02), xycoords="axes fraction", fontsize=7)
 
 
 def _write_qbias(rows: list[dict], variants: list[str], out_dir: Path) -> list[Path]:
@@ -548,11 +547,11 @@ def _write_qbias(rows: list[dict], variants: list[str], out_dir: Path) -> list[P
     task's units (right), mean ± sample std over seeds."""
     envs = list(dict.fromkeys(row["env"] for row in rows))
     colours = _colours(variants)
-    figure, panels = _pyplot().subplots(len(envs), 2, figsize=(10, 2.8 * len(envs)), squeeze=False)
+    figure, panels = _pyplot().subplots(len(envs), 2, figsize=(11, 3.0 * len(envs)), squeeze=False)
     for (critic, task), env in zip(panels, envs):
         in_env = [row for row in rows if row["env"] == env]
         for axes, key, n_key in ((critic, "redq", "n_redq"), (task, "task_units", "n_task_units")):
-            shown = []
+            shown: list[tuple[np.ndarray, np.ndarray]] = []
             for variant in dict.fromkeys(row["variant"] for row in in_env):
                 curve = [row for row in in_env if row["variant"] == variant and row[n_key]]
                 if not curve:
@@ -562,8 +561,8 @@ def _write_qbias(rows: list[dict], variants: list[str], out_dir: Path) -> list[P
                 std = np.nan_to_num(np.array([row[f"{key}_std"] for row in curve]))
                 axes.plot(timesteps, mean, color=colours[variant], marker="o", markersize=3)
                 axes.fill_between(timesteps, mean - std, mean + std, color=colours[variant], alpha=0.15)
-                shown += [mean - std, mean + std]
-            _limits_without_the_first(axes, shown)
+                shown.append((np.array(timesteps), mean))
+            _compress_early_outliers(axes, shown)
             if not shown:
                 axes.text(0.5, 0.5, "no run logged this measure", ha="center", va="center", transform=axes.transAxes)
                 axes.set_yticks([])
@@ -571,7 +570,7 @@ def _write_qbias(rows: list[dict], variants: list[str], out_dir: Path) -> list[P
             axes.grid(alpha=0.3)
             axes.tick_params(labelsize=7)
             counts = _seed_counts([row for row in in_env if row[n_key]], n_key)
-            axes.set_title(f"{env}, seeds: {counts or 'none'}", fontsize=9)
+            axes.set_title(f"{env}\nseeds: {counts or 'none'}", fontsize=8)
         critic.set_ylabel("(Q - G) / mean |G|, critic's units", fontsize=8)
         task.set_ylabel("Q / factor - G_task, task's units", fontsize=8)
     for axes in panels[-1]:
