@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import math
 import os
 from dataclasses import dataclass
 from typing import Any
@@ -23,6 +22,7 @@ from stable_baselines3.common.logger import CSVOutputFormat
 from stable_baselines3.common.vec_env import unwrap_vec_normalize
 from stable_baselines3.td3 import TD3
 
+from sb3_ersac.common.checks import check_positive_number, derives_from_contrib
 from sb3_ersac.common.retrieval import EpisodicRetrieval
 
 MAX_EPISODE_STEPS = 10_000
@@ -87,15 +87,10 @@ class QBias:
         return float(np.mean(self.q_values / self.reward_factor - self.task_returns))
 
 
-def _is_named(model: BaseAlgorithm, names: tuple[str, ...]) -> bool:
-    """Whether ``model`` derives from one of sb3-contrib's algorithms named ``names`` (an optional dependency)."""
-    return any(base.__name__ in names and base.__module__.startswith("sb3_contrib") for base in type(model).__mro__)
-
-
 def _agent(model: BaseAlgorithm) -> Any:
     """``model`` as the actor-critic it must be: SAC's or TD3's family, or sb3-contrib's TQC or CrossQ (and the
     episodic versions of all of them); refused in one sentence otherwise."""
-    if isinstance(model, (SAC, TD3)) or _is_named(model, ("TQC", "CrossQ")):
+    if isinstance(model, (SAC, TD3)) or derives_from_contrib(type(model), ("TQC", "CrossQ")):
         return model
     raise ValueError(
         "Q-bias is defined for SAC- and TD3-family agents and sb3-contrib's TQC and CrossQ (SAC, ERSAC, TD3, DDPG, "
@@ -165,8 +160,7 @@ def measure_q_bias(
     both ``n_states`` states and ``min_episodes`` episodes, or ``max_episodes`` episodes.
     The policy's sampling draws from a fork of torch's random state, so measuring leaves training as it was."""
     agent = _agent(model)
-    if not (math.isfinite(reward_scale) and reward_scale > 0):
-        raise ValueError(f"reward_scale must be a positive finite number; got {reward_scale!r}.")
+    check_positive_number("reward_scale", reward_scale)
     devices = [agent.device] if agent.device.type == "cuda" else []
     was_training = agent.policy.training
     agent.policy.set_training_mode(False)
@@ -284,8 +278,7 @@ class QBiasCallback(BaseCallback):
             )
         if min_episodes > max_episodes:
             raise ValueError(f"QBiasCallback: min_episodes ({min_episodes}) must not exceed max_episodes ({max_episodes}).")
-        if not (isinstance(reward_scale, (int, float)) and math.isfinite(reward_scale) and reward_scale > 0):
-            raise ValueError(f"QBiasCallback: reward_scale must be a positive finite number; got {reward_scale!r}.")
+        check_positive_number("QBiasCallback: reward_scale", reward_scale)
         self.eval_freq = eval_freq
         self.n_states = n_states
         self.max_steps_per_episode = max_steps_per_episode

@@ -50,6 +50,19 @@ def check_memory_usage(algo: str, optimize_memory_usage: bool) -> None:
         )
 
 
+def check_positive_number(name: str, value: Any) -> None:
+    """Raise one sentence unless ``value`` is a real number above 0 and finite (a reward factor)."""
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if not (ok and math.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be a positive finite number; got {value!r}.")
+
+
+def derives_from_contrib(cls: type, names: tuple[str, ...]) -> bool:
+    """Whether ``cls`` derives from one of sb3-contrib's algorithms named ``names``, without importing sb3-contrib
+    (an optional dependency)."""
+    return any(base.__name__ in names and base.__module__.startswith("sb3_contrib") for base in cls.__mro__)
+
+
 def check_positive_int(name: str, value: Any) -> None:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
         raise ValueError(f"{name} must be an integer of at least 1; got {value!r}.")

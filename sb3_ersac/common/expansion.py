@@ -17,7 +17,6 @@ sentence that says why (:data:`SUPPORTED_BASES`).
 
 from __future__ import annotations
 
-import importlib
 import io
 import pathlib
 import warnings
@@ -41,6 +40,7 @@ from sb3_ersac.common.checks import (
     check_off_policy_options,
     check_same_settings,
     check_vec_normalize,
+    derives_from_contrib,
 )
 from sb3_ersac.common.memory import EpisodicMemory
 from sb3_ersac.common.past_block import PastStateExtractor
@@ -63,16 +63,6 @@ SUPPORTED_BASES: tuple[tuple[str, str], ...] = (
     ("sb3_contrib", "TQC"),
     ("sb3_contrib", "CrossQ"),
 )
-
-
-def _supported_bases() -> tuple[type, ...]:
-    found: list[type] = [SAC, TD3]
-    try:  # sb3-contrib is the optional extra `contrib`
-        contrib = importlib.import_module("sb3_contrib")
-        found += [contrib.TQC, contrib.CrossQ]
-    except ImportError:
-        pass
-    return tuple(found)
 
 
 def _base_algorithm(cls: type) -> type | None:
@@ -113,7 +103,7 @@ class EpisodicExpansion(OffPolicyAlgorithm):
     def __init_subclass__(cls, **kwargs: Any) -> None:
         super().__init_subclass__(**kwargs)
         base = _base_algorithm(cls)
-        if base is None or issubclass(base, _supported_bases()):
+        if base is None or issubclass(base, (SAC, TD3)) or derives_from_contrib(base, ("TQC", "CrossQ")):
             return
         if not issubclass(base, OffPolicyAlgorithm):
             why = "it is on-policy: it has no replay buffer for the episodic memory to live in"

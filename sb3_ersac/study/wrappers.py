@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-import math
 from typing import SupportsFloat
 
 import gymnasium as gym
 from gymnasium.core import ActType, ObsType
+
+from sb3_ersac.common.checks import check_positive_number
 
 
 class ScaleReward(gym.RewardWrapper, gym.utils.RecordConstructorArgs):
@@ -16,8 +17,7 @@ class ScaleReward(gym.RewardWrapper, gym.utils.RecordConstructorArgs):
     ``EvalCallback`` report are the task's own, unscaled ones: only what the agent learns from changes."""
 
     def __init__(self, env: gym.Env[ObsType, ActType], scale: float):
-        if not (isinstance(scale, (int, float)) and math.isfinite(scale) and scale > 0):
-            raise ValueError(f"ScaleReward: scale must be a positive finite number, got {scale!r}.")
+        check_positive_number("ScaleReward: scale", scale)
         gym.utils.RecordConstructorArgs.__init__(self, scale=scale)
         gym.RewardWrapper.__init__(self, env)
         self.scale = float(scale)

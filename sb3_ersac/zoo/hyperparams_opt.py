@@ -65,7 +65,9 @@ def _base_sampler_name(algorithm: type) -> str | None:
         return "sample_sac_params"
     if issubclass(algorithm, (TD3, DDPG)):
         return "sample_td3_params"
-    if any(base.__name__ == "TQC" and base.__module__.startswith("sb3_contrib") for base in algorithm.__mro__):
+    from sb3_ersac.common.checks import derives_from_contrib
+
+    if derives_from_contrib(algorithm, ("TQC",)):
         return "sample_tqc_params"
     return None
 
