@@ -7,7 +7,7 @@ from gymnasium import spaces
 from test_memory import fill_random
 
 from sb3_ersac import EpisodicReplayBuffer
-from sb3_ersac.common.knn import CellIndex, Exclusion, k_nearest
+from sb3_ersac.common.knn import CellIndex, Exclusion, exact_distance, k_nearest, may_be_within
 from sb3_ersac.common.memory import EpisodicMemory
 
 SMALL_CELLS = {"cell_size": 8, "min_keys": 32, "probe": 2}  # cells from 32 keys on: the index is exercised
@@ -39,6 +39,23 @@ def test_choice_is_exact_far_from_the_origin(offset):
     assert cells.active
     found, found_distance = cells.search(queries[:1], 2)
     assert th.equal(found, index[:1]) and th.equal(found_distance, distance[:1])
+
+
+@pytest.mark.parametrize("offset", [0.0, 100.0, 1000.0])
+def test_screen_never_misses_a_key_within_the_limit(offset):
+    """The pending merge keeps only the rows the float64 screen passes: it must pass every pair whose exact
+    float32 distance is within the limit, also at the limit itself, far from the origin and for duplicates."""
+    rng = np.random.default_rng(3)
+    keys = th.as_tensor(walk(rng, 300, 10, offset, 0.01))
+    keys[100:110] = keys[50]  # duplicates: distance 0
+    queries = keys[rng.integers(0, 300, size=256)] + th.as_tensor(rng.normal(scale=0.003, size=(256, 10)), dtype=th.float32)
+    queries[:10] = keys[50]
+    exact = exact_distance(keys, th.arange(300).expand(256, 300), queries)
+    for limit in (exact.kthvalue(1, dim=1).values, exact.kthvalue(3, dim=1).values, exact.median(dim=1).values):
+        passed = may_be_within(queries, keys, limit)
+        assert passed[exact <= limit.unsqueeze(1)].all()
+        assert passed.float().mean() < 0.9  # and it screens: the limit excludes most keys
+    assert may_be_within(queries, keys, th.full((256,), float("inf"))).all()
 
 
 @pytest.mark.parametrize("offset", [100.0, 1000.0])

@@ -70,6 +70,20 @@ def exact_distance(keys: th.Tensor, index: th.Tensor, queries: th.Tensor) -> th.
     return (keys[index] - queries.unsqueeze(1)).norm(dim=-1)
 
 
+def may_be_within(queries: th.Tensor, keys: th.Tensor, limit: th.Tensor) -> th.Tensor:
+    """``(B, M)`` bool, True wherever ``exact_distance`` of key ``m`` to query ``b`` may be ``<= limit[b]``.
+
+    A screen that never misses: float64 squared distances around the queries' mean (one BLAS product
+    instead of B x M distance vectors), compared with a slack above the rounding of both formulas."""
+    origin = queries.double().mean(0)
+    centred_queries, centred_keys = queries.double() - origin, keys.double() - origin
+    query_norm, key_norm = (centred_queries * centred_queries).sum(1, keepdim=True), (centred_keys * centred_keys).sum(1)
+    squared = th.addmm(query_norm + key_norm, centred_queries, centred_keys.T, alpha=-2.0)
+    rounding = 1e-12 * (query_norm + key_norm) + 1e-30
+    bound = limit.double().unsqueeze(1)
+    return squared <= bound * bound * (1 + 4 * _BOUND_SLACK) + rounding
+
+
 def sort_neighbors(index: th.Tensor, distance: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
     """Sort each row by distance, ties by slot index (invalid entries carry ``inf`` and go last)."""
     order = th.argsort(index, dim=1, stable=True)

@@ -20,7 +20,7 @@ from typing import Literal
 
 import torch as th
 
-from sb3_ersac.common.knn import CellIndex, Exclusion, k_nearest, rank_in_group, sort_neighbors
+from sb3_ersac.common.knn import CellIndex, Exclusion, k_nearest, may_be_within, rank_in_group, sort_neighbors
 
 WEIGHTINGS = ("softmin", "inverse", "uniform")
 KeyName = Literal["state", "state_action"]
@@ -328,19 +328,24 @@ class EpisodicMemory:
         Only a pending slot at most as far as a row's K-th can change that row; those rows take their
         nearest few pending slots and are sorted again (distances by the one exact formula)."""
         pending = self._pending
-        # |q - k| as knn.exact_distance computes it, broadcast rather than gathered per query
-        pending_distance = (self._key_table(key)[pending].unsqueeze(0) - queries.unsqueeze(1)).norm(dim=-1)
-        if episode is not None and from_step is not None:
-            pending_episode, pending_step = self.slot_meta(pending)
-            own = pending_episode.unsqueeze(0) == episode.unsqueeze(1)
-            pending_distance.masked_fill_(own & (pending_step.unsqueeze(0) >= from_step.unsqueeze(1)), math.inf)
         k = index.shape[1]
-        near = pending_distance <= distance[:, k - 1 :]
-        near &= th.isfinite(pending_distance)
-        rows = th.nonzero(near.any(1)).flatten()
+        pending_keys = self._key_table(key)[pending]
+        rows = th.nonzero(may_be_within(queries, pending_keys, distance[:, k - 1]).any(1)).flatten()
         if not rows.numel():
             return
-        top = th.topk(pending_distance[rows], int(near[rows].sum(1).max()), dim=1, largest=False)
+        # |q - k| as knn.exact_distance computes it, broadcast rather than gathered per query
+        pending_distance = (pending_keys.unsqueeze(0) - queries[rows].unsqueeze(1)).norm(dim=-1)
+        if episode is not None and from_step is not None:
+            pending_episode, pending_step = self.slot_meta(pending)
+            own = pending_episode.unsqueeze(0) == episode[rows].unsqueeze(1)
+            pending_distance.masked_fill_(own & (pending_step.unsqueeze(0) >= from_step[rows].unsqueeze(1)), math.inf)
+        near = pending_distance <= distance[rows, k - 1 :]
+        near &= th.isfinite(pending_distance)
+        keep = near.any(1)
+        rows, pending_distance, near = rows[keep], pending_distance[keep], near[keep]
+        if not rows.numel():
+            return
+        top = th.topk(pending_distance, int(near.sum(1).max()), dim=1, largest=False)
         found = pending[top.indices].masked_fill(th.isinf(top.values), -1)
         merged_index, merged_distance = _first_k(th.cat([index[rows], found], 1), th.cat([distance[rows], top.values], 1), k)
         index[rows], distance[rows] = merged_index, merged_distance
