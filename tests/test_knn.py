@@ -1,5 +1,7 @@
 """The search (sb3_ersac.common.knn) and the memory's lists against a float64 brute force."""
 
+import itertools
+
 import numpy as np
 import pytest
 import torch as th
@@ -127,6 +129,49 @@ def test_lists_kept_through_the_index_equal_brute_force_through_overwrites(n_col
         queries = brute.keys(key)[:5] + 0.01
         assert th.equal(cached.nearest(queries, key, 2).index, brute.nearest(queries, key, 2).index)
     assert cached.indexes[key].active and cached.indexes[key].fits >= 2
+
+
+@pytest.mark.parametrize("upkeep_block", [16, 256])
+@pytest.mark.parametrize("n_columns", [1, 3])
+def test_act_time_searches_kept_as_lists_equal_searched_lists(n_columns, upkeep_block):
+    """A write that stores the states just acted on keeps that search as their lists until the catch-up
+    settles them: reads in between, and the settled lists, equal those of a memory that searched them.
+    Duplicated states (every 7th step rounded) tie at the lists' bounds: a new slot as near as the bound
+    enters where its slot comes before the bound's (a defect until the lists kept their bound's slot)."""
+    rng = np.random.default_rng(4)
+    settings = dict(seed=1, cached_keys=("state", "state_action"), index_kwargs=SMALL_CELLS, upkeep_block=upkeep_block)
+    memories = [EpisodicMemory(120, n_columns, 4, 2, 3, **settings) for _ in range(2)]
+    acting, searching = memories
+    brute = EpisodicMemory(120, n_columns, 4, 2, 3, seed=1)
+    states = walk(rng, 400 * n_columns, 4, 50.0, 0.05).reshape(400, n_columns, 4)
+    states[::7] = states[::7].round(0)  # ties
+    kept = 0
+    for t in range(400):
+        obs = th.as_tensor(states[t])
+        act = th.as_tensor(rng.uniform(-1, 1, size=(n_columns, 2)), dtype=th.float32)
+        ends = th.as_tensor(rng.random(n_columns) < 0.05)
+        if rng.random() < 0.9:
+            found = acting.nearest_to_new_states(acting.state_key(obs), 2)
+            expected = brute.nearest(brute.state_key(obs), "state", 2)
+            assert th.equal(found.index, expected.index) and th.equal(found.distance, expected.distance)
+            if rng.random() < 0.1:  # another query before the write: nothing is kept
+                acting.nearest_to_new_states(acting.state_key(obs) + 1.0, 2)
+        for memory in memories + [brute]:
+            memory.write(t % 120, obs, act, th.zeros(n_columns), ends)
+        kept += int(acting._provisional.sum())
+        if t % 37 == 36 or t == 399:
+            slots = th.arange(brute.n_slots)
+            episode, step = brute.slot_meta(slots)
+            for key, memory in itertools.product(("state", "state_action"), memories):
+                fast = memory.slot_neighbors(slots, key)
+                reference = brute.nearest(brute.keys(key), key, 2, episode, step)
+                assert th.equal(fast.index, reference.index) and th.equal(fast.distance, reference.distance)
+    assert kept > 0
+    for memory in memories:
+        memory.catch_up()
+    for table in ("cache_index", "cache_distance", "cache_bound"):
+        for key in ("state", "state_action"):
+            assert th.equal(getattr(acting, table)[key], getattr(searching, table)[key])
 
 
 def test_bulk_build_equals_incremental_writes_with_cells():

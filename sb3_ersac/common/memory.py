@@ -127,6 +127,8 @@ class EpisodicMemory:
         self.cache_index = {key: th.full((n_slots, length), -1, dtype=th.long, device=self.device) for key in self.cached_keys}
         self.cache_distance = {key: th.full((n_slots, length), math.inf, device=self.device) for key in self.cached_keys}
         self.cache_bound = {key: th.full((n_slots,), math.inf, device=self.device) for key in self.cached_keys}
+        # the slot at the bound (the first one past the list), so that a tie with the bound is decided by slot
+        self.cache_bound_slot = {key: th.full((n_slots,), -1, dtype=th.long, device=self.device) for key in self.cached_keys}
         # The search index of each cached key; its balls are the lists' bounds (which lists a new key enters).
         index_kwargs = {"seed": int(seed), **(index_kwargs or {})}
         self.indexes = {
@@ -141,6 +143,11 @@ class EpisodicMemory:
         self._overwritten = th.zeros(0, dtype=th.long, device=self.device)
         self._stale = th.zeros(n_slots if self.cached_keys else 0, dtype=th.bool, device=self.device)
         self._writes_held_back = 0
+        # Pending slots whose state-key list is the act-time search of the state they store (see
+        # nearest_to_new_states), brought up to date by the next catch-up instead of searched again.
+        self._provisional = th.zeros(n_slots if "state" in self.cached_keys else 0, dtype=th.bool, device=self.device)
+        self._act_search: tuple[th.Tensor, th.Tensor, th.Tensor, int] | None = None
+        self._version = 0  # changes with every write and catch-up: an act-time search is kept only if nothing did
 
         self.open_episode = th.arange(n_columns, dtype=th.long)  # per column, on the CPU
         self.open_step = th.zeros(n_columns, dtype=th.long)
@@ -176,11 +183,16 @@ class EpisodicMemory:
         self.step[row, columns] = self.open_step[columns].to(self.device)
         self.episode_return[row, columns] = float("nan")
         written = th.arange(row * self.n_columns, row * self.n_columns + observations.shape[0], device=self.device)
-        if self.cached_keys and not self._cache_deferred:
+        upkeep = bool(self.cached_keys) and not self._cache_deferred
+        if upkeep:
             self._hold_back(written)
-        self.state_keys[row, columns] = self.state_key(observations)
+        state_keys = self.state_key(observations)
+        self.state_keys[row, columns] = state_keys
         self.state_action_keys[row, columns] = self.state_action_key(observations, actions)
         self.n_rows_written = max(self.n_rows_written, row + 1)
+        if upkeep:
+            self._keep_act_search(written, state_keys)
+        self._version += 1
         if self._writes_held_back >= self.upkeep_block:
             self.catch_up()
 
@@ -256,6 +268,19 @@ class EpisodicMemory:
         valid = index >= 0
         return Neighbors(index=index.clamp_min(0), distance=distance, valid=valid)
 
+    def nearest_to_new_states(self, queries: th.Tensor, k: int) -> Neighbors:
+        """:meth:`nearest` on the state key, without exclusions, for states that the next write may store
+        (act time: the policy's input for the state it is about to act in).
+
+        Where the state key has lists, the search goes on to a list's length, and if the next write stores
+        these very states before anything else changes, their slots keep the result as their lists: the
+        catch-up then brings them up to date instead of searching them again."""
+        if "state" not in self.cached_keys or self._cache_deferred:
+            return self.nearest(queries, "state", k)
+        found = self.nearest(queries, "state", max(k, self.n_neighbors + _CACHE_SLACK + 1))
+        self._act_search = (queries.clone(), found.index.masked_fill(~found.valid, -1), found.distance, self._version)
+        return Neighbors(index=found.index[:, :k], distance=found.distance[:, :k], valid=found.valid[:, :k])
+
     def slot_neighbors(self, slots: th.Tensor, key: KeyName) -> Neighbors:
         """The K nearest of stored slots (flat indices), excluding each slot and its episode's
         later slots: read from the cache where the key is cached, else searched."""
@@ -278,7 +303,10 @@ class EpisodicMemory:
         self._merge_pending(key, queries, index, distance, episode, step)
         # A slot written since has no list yet; a list left with fewer than K (and not every eligible
         # slot) may miss one: search those afresh.
-        again = th.nonzero(self._stale[slots] | ((left < k) & th.isfinite(self.cache_bound[key][slots]))).flatten()
+        unlisted = self._stale[slots]
+        if key == "state" and self._provisional.numel():
+            unlisted &= ~self._provisional[slots]
+        again = th.nonzero(unlisted | ((left < k) & th.isfinite(self.cache_bound[key][slots]))).flatten()
         if again.numel():
             found = self.nearest(queries[again], key, k, episode[again], step[again])
             index[again] = found.index.masked_fill(~found.valid, -1)
@@ -354,6 +382,8 @@ class EpisodicMemory:
     def _hold_back(self, written: th.Tensor) -> None:
         """``written`` are about to get new keys: they leave the indexes and wait for :meth:`catch_up`."""
         self._writes_held_back += written.numel()
+        if self._provisional.numel():
+            self._provisional[written] = False
         fresh = written[~self._stale[written]]
         if not fresh.numel():
             return
@@ -375,8 +405,10 @@ class EpisodicMemory:
         """
         new, overwritten = self._pending, self._overwritten
         self._writes_held_back = 0
+        self._version += 1
         if not new.numel():
             return
+        settled = self._settle_provisional(new)
         self._pending, self._overwritten = new[:0], overwritten[:0]
         gone = th.zeros_like(self._stale)
         gone[overwritten] = True
@@ -385,12 +417,65 @@ class EpisodicMemory:
         for key in self.cached_keys:
             # no ball until the slot's own list is searched, so no cell's reach grows from an old bound
             self.cache_bound[key][new] = 0.0
+            self.cache_bound_slot[key][new] = -1
             self.cache_index[key][new] = -1
             self.indexes[key].update(new, self.n_slots)
             if overwritten.numel():
                 self._drop_from_lists(key, gone)
-            self._search_lists_by_cell(key, new)
+            unsearched = new
+            if key == "state" and settled is not None:
+                slots, index, distance = settled
+                length = self.n_neighbors + _CACHE_SLACK
+                self.cache_index[key][slots] = index[:, :length]
+                self.cache_distance[key][slots] = distance[:, :length]
+                self.cache_bound[key][slots] = distance[:, length]
+                self.cache_bound_slot[key][slots] = index[:, length]
+                self.indexes[key].raise_reach(slots)
+                unsearched = new[~th.isin(new, slots)]
+            self._search_lists_by_cell(key, unsearched)
             self._enter_lists(key, new, episode)
+
+    def _keep_act_search(self, written: th.Tensor, state_keys: th.Tensor) -> None:
+        """The written slots take the act-time search as their state-key lists, if it was of these very keys
+        and nothing was written or caught up since."""
+        search, self._act_search = self._act_search, None
+        if search is None or not self._provisional.numel():
+            return
+        queries, index, distance, version = search
+        if version != self._version or queries.shape != state_keys.shape or not th.equal(queries, state_keys):
+            return
+        # a list and its bound, as _search_lists keeps them
+        length = self.n_neighbors + _CACHE_SLACK
+        self.cache_index["state"][written] = index[:, :length]
+        self.cache_distance["state"][written] = distance[:, :length]
+        self.cache_bound["state"][written] = distance[:, length]
+        self.cache_bound_slot["state"][written] = index[:, length]
+        self._provisional[written] = True
+
+    def _settle_provisional(self, new: th.Tensor) -> tuple[th.Tensor, th.Tensor, th.Tensor] | None:
+        """The state-key lists (length + 1 entries) of the new slots that kept their act-time search, as a
+        search at this catch-up would find them: the entries overwritten since are dropped and the pending
+        writes merged. A list is settled only where that provably leaves its length + 1 nearest: every slot
+        outside it is at least as far as the act-time search's last entry (its bound); the rest are searched.
+        Called before the pending writes are taken in."""
+        if not self._provisional.numel():
+            return None
+        slots = new[self._provisional[new]]
+        self._provisional[new] = False
+        if not slots.numel():
+            return None
+        length = self.n_neighbors + _CACHE_SLACK
+        bound, bound_slot = self.cache_bound["state"][slots], self.cache_bound_slot["state"][slots]
+        index = th.cat([self.cache_index["state"][slots], bound_slot.unsqueeze(1)], 1)
+        distance = th.cat([self.cache_distance["state"][slots], bound.unsqueeze(1)], 1)
+        gone = (index >= 0) & self._stale[index.clamp_min(0)]
+        index, distance = sort_neighbors(index.masked_fill(gone, -1), distance.masked_fill(gone, math.inf))
+        episode, step = self.slot_meta(slots)
+        self._merge_pending("state", self._key_table("state")[slots], index, distance, episode, step)
+        # proven where the new last entry comes no later than the old one (by distance, then slot)
+        last, last_distance = index[:, length], distance[:, length]
+        proven = th.isinf(bound) | (last_distance < bound) | ((last_distance == bound) & (last >= 0) & (last <= bound_slot))
+        return slots[proven], index[proven], distance[proven]
 
     def _search_lists(self, key: KeyName, slots: th.Tensor, episode: th.Tensor, step: th.Tensor) -> None:
         """Search the lists of ``slots`` afresh (their episode from their own step on excluded)."""
@@ -400,6 +485,7 @@ class EpisodicMemory:
         self.cache_index[key][slots] = index[:, :length]
         self.cache_distance[key][slots] = found.distance[:, :length]
         self.cache_bound[key][slots] = found.distance[:, length]
+        self.cache_bound_slot[key][slots] = index[:, length]
         self.indexes[key].raise_reach(slots)
 
     def _search_lists_by_cell(self, key: KeyName, slots: th.Tensor) -> None:
@@ -430,8 +516,10 @@ class EpisodicMemory:
     def rebuild_neighbor_cache(self) -> None:
         """Refit every index and search every cached list afresh, one cell's slots at a time."""
         self._stale.fill_(False)
+        self._provisional.fill_(False)
         self._pending, self._overwritten = self._pending[:0], self._overwritten[:0]
         self._writes_held_back = 0
+        self._version += 1
         for key in self.cached_keys:
             index = self.indexes[key]
             index.n_keys = self.n_slots
@@ -440,6 +528,7 @@ class EpisodicMemory:
             if self.n_slots >= min(index.min_keys, _BULK_MIN_KEYS):
                 index.fit()
             self.cache_bound[key].fill_(math.inf)
+            self.cache_bound_slot[key].fill_(-1)
             if index.active:
                 groups = [index.members[cell][: int(index.count[cell])] for cell in range(index.members.shape[0])]
             else:
@@ -472,12 +561,15 @@ class EpisodicMemory:
             self._search_lists_by_cell(key, short)
 
     def _enter_lists(self, key: KeyName, new: th.Tensor, episode: th.Tensor) -> None:
-        """Put each new slot into the lists whose bound it beats (strictly nearer), but not into its
-        own episode's earlier slots' lists, nor into the new slots' lists (searched with it)."""
+        """Put each new slot into the lists whose bound it comes before (nearer, or as near and a lower slot
+        than the bound's), but not into its own episode's earlier slots' lists, nor into the new slots' lists
+        (searched with it)."""
         index, distance, bound = self.cache_index[key], self.cache_distance[key], self.cache_bound[key]
+        bound_slot = self.cache_bound_slot[key]
         which, rows, slot_distance = self.indexes[key].within(self._key_table(key)[new])
         slot = new[which]
-        keep = (slot_distance < bound[rows]) & (self.episode.view(-1)[rows] != episode[which]) & ~th.isin(rows, new)
+        keep = _before(slot_distance, slot, bound[rows], bound_slot[rows])
+        keep &= (self.episode.view(-1)[rows] != episode[which]) & ~th.isin(rows, new)
         # a list searched again after an overwrite may hold the new slot already
         keep &= ~(index[rows] == slot.unsqueeze(1)).any(1)
         rows, slot, slot_distance = rows[keep], slot[keep], slot_distance[keep]
@@ -493,8 +585,11 @@ class EpisodicMemory:
         merged_index[at, length + rank], merged_distance[at, length + rank] = slot, slot_distance
         merged_index, merged_distance = sort_neighbors(merged_index, merged_distance)
         index[lists], distance[lists] = merged_index[:, :length], merged_distance[:, :length]
-        # the first entry past the end (inf if the list had room) is the new bound
-        bound[lists] = th.minimum(bound[lists], merged_distance[:, length])
+        # the first entry past the end (inf if the list had room) is the new bound, if it comes before the old
+        pushed_distance, pushed_slot = merged_distance[:, length], merged_index[:, length]
+        earlier = _before(pushed_distance, pushed_slot, bound[lists], bound_slot[lists])
+        bound[lists] = th.where(earlier, pushed_distance, bound[lists])
+        bound_slot[lists] = th.where(earlier, pushed_slot, bound_slot[lists])
 
     def trajectories(
         self,
@@ -558,6 +653,7 @@ class EpisodicMemory:
             tensors[f"cache_index_{key}"] = self.cache_index[key][: self.n_slots].cpu()
             tensors[f"cache_distance_{key}"] = self.cache_distance[key][: self.n_slots].cpu()
             tensors[f"cache_bound_{key}"] = self.cache_bound[key][: self.n_slots].cpu()
+            tensors[f"cache_bound_slot_{key}"] = self.cache_bound_slot[key][: self.n_slots].cpu()
         return {
             **tensors,
             "capacity": self.capacity,
@@ -628,7 +724,19 @@ class EpisodicMemory:
                 index.fit()
         memory.next_episode_id = int(state["next_episode_id"])
         memory.start_new_episodes()
+        if all(f"cache_bound_slot_{key}" in state for key in cached_keys):
+            for key in cached_keys:
+                memory.cache_bound_slot[key][: memory.n_slots] = state[f"cache_bound_slot_{key}"].to(memory.device)
+        else:  # saved before the lists kept their bound's slot: search them afresh
+            memory.rebuild_neighbor_cache()
         return memory
+
+
+def _before(distance: th.Tensor, slot: th.Tensor, other_distance: th.Tensor, other_slot: th.Tensor) -> th.Tensor:
+    """Whether ``(distance, slot)`` comes before ``(other_distance, other_slot)`` in the lists' order
+    (nearer first, ties by slot; -1 / inf, nothing, comes last)."""
+    tie_won = (slot >= 0) & ((slot < other_slot) | (other_slot < 0))
+    return (distance < other_distance) | ((distance == other_distance) & tie_won)
 
 
 def _first_k(index: th.Tensor, distance: th.Tensor, k: int) -> tuple[th.Tensor, th.Tensor]:

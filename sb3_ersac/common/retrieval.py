@@ -171,7 +171,7 @@ class EpisodicRetrieval:
         holds the current episode's future)."""
         memory = self.memory
         obs = th.as_tensor(np.asarray(observations), dtype=th.float32, device=memory.device).reshape(-1, memory.obs_dim)
-        neighbors = memory.nearest(memory.state_key(obs), "state", self.n_neighbors)
+        neighbors = memory.nearest_to_new_states(memory.state_key(obs), self.n_neighbors)
         return self.past_state(obs, neighbors, None, None).cpu().numpy()
 
     def past_reward_at(self, observations: np.ndarray, actions: np.ndarray) -> np.ndarray:
