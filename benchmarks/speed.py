@@ -12,7 +12,8 @@ buffer (random-action transitions of the task), so
 the memory is as full as late in training. Then they train in alternating chunks of env steps,
 so that machine drift hits both alike; the figure is env steps per second over all chunks.
 After the timed chunks it prices the parts of one env step for each agent (acting, storing the
-transition, sampling a batch, the gradient step less its sampling), alternating the agents.
+transition, acting then storing that state as training does, sampling a batch, one gradient step on a
+batch sampled beforehand), alternating the agents.
 """
 
 from __future__ import annotations
@@ -77,7 +78,8 @@ def prefill(model, data: dict[str, np.ndarray]) -> float:
 
 def time_parts(models: dict, batch_size: int, repeats: int = 100, rounds: int = 3) -> dict[str, float]:
     """Milliseconds per call of what one env step costs each model, after the timed run: acting on one
-    observation, storing one transition, sampling a batch, and one gradient step less its sampling.
+    observation, storing one transition, acting then storing that state, sampling a batch, and one gradient
+    step on a batch sampled beforehand.
     Models alternate within each round; the figure is the median over rounds."""
     times: dict[str, list[float]] = {}
 
@@ -101,16 +103,27 @@ def time_parts(models: dict, batch_size: int, repeats: int = 100, rounds: int = 
                 )  # fmt: skip
 
             observations = buffer.observations[rows]
+
+            def act_then_store(i: int, model=model, buffer=buffer, rows=rows, store=store) -> None:
+                model.predict(buffer.observations[rows[i % repeats]])
+                store(i)
+
             timed(f"{name}_act_ms", lambda i, model=model, observations=observations: model.predict(observations[i]))
             # the memory takes writes in a block at a time: time several blocks, so the figure is the mean cost
             memory = getattr(buffer, "memory", None)
-            timed(f"{name}_store_ms", store, max(repeats, 4 * getattr(memory, "upkeep_block", 1)))
+            writes = max(repeats, 4 * getattr(memory, "upkeep_block", 1))
+            timed(f"{name}_store_ms", store, writes)
+            # as in training: the write stores the state just acted on (ERSAC keeps that search as its list)
+            timed(f"{name}_act_store_ms", act_then_store, writes)
             timed(f"{name}_sample_ms", lambda i, buffer=buffer: buffer.sample(batch_size))
-            timed(f"{name}_train_step_ms", lambda i, model=model: model.train(gradient_steps=1, batch_size=batch_size))
-    parts = {name: float(np.median(values)) for name, values in times.items()}
-    for name in models:
-        parts[f"{name}_update_ms"] = parts.pop(f"{name}_train_step_ms") - parts[f"{name}_sample_ms"]
-    return parts
+            # the gradient step on one batch sampled beforehand, so that no retrieval is in its figure
+            batch = buffer.sample(batch_size)
+            buffer.sample = lambda *args, batch=batch, **kwargs: batch
+            try:
+                timed(f"{name}_update_ms", lambda i, model=model: model.train(gradient_steps=1, batch_size=batch_size))
+            finally:
+                del buffer.sample  # the instance attribute: the buffer's own method again
+    return {name: float(np.median(values)) for name, values in times.items()}
 
 
 def train_benchmark(args: argparse.Namespace) -> dict:
@@ -133,6 +146,8 @@ def train_benchmark(args: argparse.Namespace) -> dict:
         base: base_class()("MlpPolicy", args.env, **shared()),
         expanded: getattr(sb3_ersac, expanded_name)("MlpPolicy", args.env, eta=args.eta, **shared()),
     }
+    if args.upkeep_block:
+        models[expanded].replay_buffer.memory.upkeep_block = args.upkeep_block
     fill_seconds = {name: prefill(model, data) if data else 0.0 for name, model in models.items()}
     if not args.from_scratch:
         for model in models.values():
@@ -168,6 +183,7 @@ def train_benchmark(args: argparse.Namespace) -> dict:
         "ratio": seconds[expanded] / seconds[base],
         "retrieval_ms_per_update": parts[f"{expanded}_sample_ms"] - parts[f"{base}_sample_ms"],
         "expanded_prefill_s": fill_seconds[expanded],
+        "upkeep_block": models[expanded].replay_buffer.memory.upkeep_block,
         "memory_mb": memory_bytes / 2**20,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         **parts,
@@ -251,6 +267,7 @@ def main() -> None:
     parser.add_argument(
         "--part-repeats", type=int, default=100, help="calls per round when pricing the parts (CrossQ's 2048-wide critics: 5)"
     )
+    parser.add_argument("--upkeep-block", type=int, default=0, help="the memory's upkeep_block (0: its default)")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--seed", type=int, default=0)
@@ -281,11 +298,11 @@ def main() -> None:
     for name in names:
         print(f"{name:<9} {result[f'{name}_steps_per_s']:.1f} env steps/s   sample {result[f'{name}_sample_ms']:.2f} ms")
     print(f"ratio {names[1]}/{names[0]} time per env step: {result['ratio']:.3f}")
-    print("ms per call          act   store  sample  gradient step (less sampling)")
+    print("ms per call          act   store  act+store  sample  gradient step (on a sampled batch)")
     for name in names:
         print(
             f"  {name:<6} {result[f'{name}_act_ms']:>13.2f} {result[f'{name}_store_ms']:>7.2f} "
-            f"{result[f'{name}_sample_ms']:>7.2f} {result[f'{name}_update_ms']:>8.2f}"
+            f"{result[f'{name}_act_store_ms']:>10.2f} {result[f'{name}_sample_ms']:>7.2f} {result[f'{name}_update_ms']:>8.2f}"
         )
     print(
         f"retrieval per update: {result['retrieval_ms_per_update']:.2f} ms; memory {result['memory_mb']:.1f} MB; "

@@ -23,7 +23,7 @@ def test_training_benchmark_reports_both_agents_and_their_ratio():
     assert result["stored_transitions"] == 500  # the ring wrapped: the timed writes overwrite
     assert result["ratio"] == pytest.approx(result["sac_steps_per_s"] / result["ersac_steps_per_s"])
     for name in ("sac", "ersac"):
-        for part in ("act", "store", "sample", "update"):
+        for part in ("act", "store", "act_store", "sample", "update"):
             assert result[f"{name}_{part}_ms"] > 0
 
 

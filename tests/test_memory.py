@@ -303,6 +303,21 @@ def test_state_dict_round_trip_keeps_retrieval_identical():
         assert th.equal(memory.slot_neighbors(slots, key).index, restored.slot_neighbors(slots, key).index)
 
 
+def test_memory_saved_without_the_bounds_slots_gets_its_lists_searched_on_load():
+    rng = np.random.default_rng(7)
+    memory = EpisodicMemory(40, 2, obs_dim=3, action_dim=1, key_dim=4, n_neighbors=2, cached_keys=("state", "state_action"))
+    fill_random(memory, 70, rng)
+    state = memory.state_dict()
+    older = {name: value for name, value in state.items() if not name.startswith("cache_bound_slot_")}
+    restored = EpisodicMemory.from_state_dict(older)
+    slots = th.arange(memory.n_slots)
+    for key in ("state", "state_action"):
+        # searched afresh: full lists (the kept ones may have lost entries to overwrites), the same neighbours
+        assert th.equal(restored.slot_neighbors(slots, key).index, memory.slot_neighbors(slots, key).index)
+        bounded = th.isfinite(restored.cache_bound[key][: memory.n_slots])
+        assert bounded.any() and (restored.cache_bound_slot[key][: memory.n_slots][bounded] >= 0).all()
+
+
 def test_deferred_cache_rebuild_equals_incremental_updates():
     rng = np.random.default_rng(8)
     incremental = EpisodicMemory(40, 2, obs_dim=3, action_dim=1, key_dim=3, n_neighbors=2, cached_keys=("state",))

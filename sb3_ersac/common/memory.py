@@ -89,7 +89,7 @@ class EpisodicMemory:
         n_neighbors: int = 2,
         cached_keys: tuple[KeyName, ...] = (),
         index_kwargs: dict | None = None,
-        upkeep_block: int = 256,
+        upkeep_block: int = 128,
     ) -> None:
         self.capacity = capacity
         self.n_columns = n_columns
