@@ -19,11 +19,15 @@ from collections import defaultdict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import yaml
 
 from sb3_ersac.common.callbacks import read_csv_log
+
+if TYPE_CHECKING:  # rliable is imported only when the statistics are written
+    from sb3_ersac.study.stats import ScorePool
 
 # Table 1's columns, in this order; the other variants (ablations) only appear in their own figures.
 MAIN_VARIANTS = ("ersac", "sac", "sac-rscale", "td3", "ddpg", "emac", "ertd3", "tqc", "ertqc", "crossq", "ercrossq")
@@ -595,36 +599,50 @@ def _write_statistics(finals: dict, variants: list[str], out_dir: Path, reps: in
     the per-task differences (:mod:`sb3_ersac.study.stats`); returns the files and the summary's section."""
     from sb3_ersac.study import stats
 
-    written: list[Path] = []
-    lines: list[str] = []
     envs = [env for env in stats.PAPER_TASKS if any(key[0] == env for key in finals)]
-    differences = stats.difference_rows(finals, envs)
-    if differences:
-        written.append(_write_csv(out_dir / "differences.csv", differences))
-        table = ["| Task | difference | runs | mean difference | 95% CI | p |", "|---|---|---|---|---|---|"]
-        for row in differences:
-            interval = "–" if np.isnan(row["ci_low"]) else f"[{row['ci_low']:+.1f}, {row['ci_high']:+.1f}]"
-            p_value = "–" if np.isnan(row["p_value"]) else f"{row['p_value']:.3f}"
-            pair, runs = f"{row['x']} - {row['y']}", f"{row['n_x']} vs {row['n_y']}"
-            table.append(f"| {row['env']} | {pair} | {runs} | {row['difference']:+.1f} | {interval} | {p_value} |")
-        (out_dir / "differences.md").write_text("\n".join(table) + "\n")
-        written.append(out_dir / "differences.md")
-        lines += ["### Per task: differences of final performance (Welch's t-test, two-sided; CI of the difference)", ""]
-        lines += ["No interval or p-value where a side has fewer than 2 runs.", "", (out_dir / "differences.md").read_text()]
+    written, lines = _write_differences(stats.difference_rows(finals, envs), out_dir)
     pool = stats.score_pool(finals, [variant for variant in stats.POOLED_VARIANTS if variant in variants], envs)
     if pool is None:
         lines += ["### Aggregates over tasks", ""]
         lines += ["None yet: ERSAC, SAC and the control share fewer than 2 seeds on any of the paper's tasks.", ""]
-        (out_dir / "statistics.md").write_text("\n".join(lines))
-        return [*written, out_dir / "statistics.md"], "\n".join(lines)
+    else:
+        aggregate_files, aggregate_lines = _write_aggregates(pool, variants, out_dir, reps, seed)
+        written += aggregate_files
+        lines += aggregate_lines
+    (out_dir / "statistics.md").write_text("\n".join(lines))
+    return [*written, out_dir / "statistics.md"], "\n".join(lines)
+
+
+def _write_differences(differences: list[dict], out_dir: Path) -> tuple[list[Path], list[str]]:
+    """``differences.csv`` and ``differences.md``: per task, ERSAC minus SAC and minus the control."""
+    if not differences:
+        return [], []
+    table = ["| Task | difference | runs | mean difference | 95% CI | p |", "|---|---|---|---|---|---|"]
+    for row in differences:
+        interval = "–" if np.isnan(row["ci_low"]) else f"[{row['ci_low']:+.1f}, {row['ci_high']:+.1f}]"
+        p_value = "–" if np.isnan(row["p_value"]) else f"{row['p_value']:.3f}"
+        pair, runs = f"{row['x']} - {row['y']}", f"{row['n_x']} vs {row['n_y']}"
+        table.append(f"| {row['env']} | {pair} | {runs} | {row['difference']:+.1f} | {interval} | {p_value} |")
+    (out_dir / "differences.md").write_text("\n".join(table) + "\n")
+    lines = ["### Per task: differences of final performance (Welch's t-test, two-sided; CI of the difference)", ""]
+    lines += ["No interval or p-value where a side has fewer than 2 runs.", "", (out_dir / "differences.md").read_text()]
+    return [_write_csv(out_dir / "differences.csv", differences), out_dir / "differences.md"], lines
+
+
+def _write_aggregates(
+    pool: ScorePool, variants: list[str], out_dir: Path, reps: int, seed: int
+) -> tuple[list[Path], list[str]]:
+    """rliable over the pool: ``aggregate.csv/png``, ``improvement.csv``, ``profiles.csv/png`` and their section."""
+    from sb3_ersac.study import stats
+
     iqm = stats.iqm_rows(pool, reps, seed)
     improvement = stats.improvement_rows(pool, reps=reps, seed=seed)
     profiles = stats.profile_rows(pool, reps=reps, seed=seed)
-    written += [_write_csv(out_dir / "aggregate.csv", iqm), _write_csv(out_dir / "profiles.csv", profiles)]
+    written = [_write_csv(out_dir / "aggregate.csv", iqm), _write_csv(out_dir / "profiles.csv", profiles)]
     if improvement:
         written.append(_write_csv(out_dir / "improvement.csv", improvement))
     pool_text = f"{', '.join(pool.envs)}; seeds {_seeds_label(' '.join(map(str, pool.seeds)))}"
-    lines += ["### Aggregates over tasks (rliable: stratified bootstrap, 95% percentile CIs)", ""]
+    lines = ["### Aggregates over tasks (rliable: stratified bootstrap, 95% percentile CIs)", ""]
     lines += [f"Pool: {pool_text}. Final performance min-max normalised per task over the pool's runs.", ""]
     lines += ["| variant | IQM | 95% CI |", "|---|---|---|"]
     lines += [f"| {row['variant']} | {row['iqm']:.2f} | [{row['ci_low']:.2f}, {row['ci_high']:.2f}] |" for row in iqm]
@@ -635,8 +653,6 @@ def _write_statistics(finals: dict, variants: list[str], out_dir: Path, reps: in
             for row in improvement
         ]
     lines.append("")
-    (out_dir / "statistics.md").write_text("\n".join(lines))
-    written.append(out_dir / "statistics.md")
 
     figure, (left, right) = _pyplot().subplots(1, 2, figsize=(10, 0.5 * max(len(iqm), len(improvement), 2) + 1.6))
     _interval_panel(left, [row["variant"] for row in iqm], [row["iqm"] for row in iqm], [row["ci_low"] for row in iqm],
@@ -665,7 +681,7 @@ def _write_statistics(finals: dict, variants: list[str], out_dir: Path, reps: in
     axes.grid(alpha=0.3)
     axes.legend(loc="lower left")
     written.append(_save(figure, out_dir / "profiles.png"))
-    return written, "\n".join(lines)
+    return written, lines
 
 
 def _write_eta_ablation(rows: list[dict], out_dir: Path) -> list[Path]:
