@@ -490,9 +490,11 @@ def _panels(n: int, columns: int, width: float, height: float):
     return figure, list(axes.flat[:n])
 
 
-def _legend_below(figure, variants: list[str], colours: dict[str, str]) -> None:
+def _legend_below(figure, variants: list[str], colours: dict[str, str], rows: list[dict]) -> None:
+    """One legend under the panels, for the variants that have rows, in the report's order."""
     from matplotlib.lines import Line2D
 
+    variants = [variant for variant in variants if any(row["variant"] == variant for row in rows)]
     handles = [Line2D([], [], color=colours[variant], marker="o", markersize=4) for variant in variants]
     figure.legend(handles, variants, loc="lower center", ncol=len(variants), frameon=False)
 
@@ -526,7 +528,7 @@ def _write_curves(rows: list[dict], variants: list[str], out_dir: Path) -> list[
         axes.set_ylabel("mean evaluation reward", fontsize=8)
         axes.tick_params(labelsize=7)
         axes.grid(alpha=0.3)
-    _legend_below(figure, [variant for variant in variants if any(row["variant"] == variant for row in rows)], colours)
+    _legend_below(figure, variants, colours, rows)
     figure.suptitle("Learning curves: mean ± sample std over seeds", fontsize=11)
     return [_save(figure, out_dir / "curves.png", legend_space=0.05), _write_csv(out_dir / "curves.csv", rows)]
 
@@ -579,7 +581,7 @@ def _write_qbias(rows: list[dict], variants: list[str], out_dir: Path) -> list[P
         task.set_ylabel("Q / factor - G_task, task's units", fontsize=8)
     for axes in panels[-1]:
         axes.set_xlabel("environment steps", fontsize=8)
-    _legend_below(figure, [variant for variant in variants if any(row["variant"] == variant for row in rows)], colours)
+    _legend_below(figure, variants, colours, rows)
     return [_save(figure, out_dir / "qbias.png", legend_space=0.04), _write_csv(out_dir / "qbias.csv", rows)]
 
 
