@@ -425,11 +425,7 @@ class EpisodicMemory:
             unsearched = new
             if key == "state" and settled is not None:
                 slots, index, distance = settled
-                length = self.n_neighbors + _CACHE_SLACK
-                self.cache_index[key][slots] = index[:, :length]
-                self.cache_distance[key][slots] = distance[:, :length]
-                self.cache_bound[key][slots] = distance[:, length]
-                self.cache_bound_slot[key][slots] = index[:, length]
+                self._set_lists(key, slots, index, distance)
                 self.indexes[key].raise_reach(slots)
                 unsearched = new[~th.isin(new, slots)]
             self._search_lists_by_cell(key, unsearched)
@@ -442,14 +438,9 @@ class EpisodicMemory:
         if search is None or not self._provisional.numel():
             return
         queries, index, distance, version = search
-        if version != self._version or queries.shape != state_keys.shape or not th.equal(queries, state_keys):
+        if version != self._version or not th.equal(queries, state_keys):
             return
-        # a list and its bound, as _search_lists keeps them
-        length = self.n_neighbors + _CACHE_SLACK
-        self.cache_index["state"][written] = index[:, :length]
-        self.cache_distance["state"][written] = distance[:, :length]
-        self.cache_bound["state"][written] = distance[:, length]
-        self.cache_bound_slot["state"][written] = index[:, length]
+        self._set_lists("state", written, index, distance)
         self._provisional[written] = True
 
     def _settle_provisional(self, new: th.Tensor) -> tuple[th.Tensor, th.Tensor, th.Tensor] | None:
@@ -464,7 +455,6 @@ class EpisodicMemory:
         self._provisional[new] = False
         if not slots.numel():
             return None
-        length = self.n_neighbors + _CACHE_SLACK
         bound, bound_slot = self.cache_bound["state"][slots], self.cache_bound_slot["state"][slots]
         index = th.cat([self.cache_index["state"][slots], bound_slot.unsqueeze(1)], 1)
         distance = th.cat([self.cache_distance["state"][slots], bound.unsqueeze(1)], 1)
@@ -472,21 +462,25 @@ class EpisodicMemory:
         index, distance = sort_neighbors(index.masked_fill(gone, -1), distance.masked_fill(gone, math.inf))
         episode, step = self.slot_meta(slots)
         self._merge_pending("state", self._key_table("state")[slots], index, distance, episode, step)
-        # proven where the new last entry comes no later than the old one (by distance, then slot)
-        last, last_distance = index[:, length], distance[:, length]
-        proven = th.isinf(bound) | (last_distance < bound) | ((last_distance == bound) & (last >= 0) & (last <= bound_slot))
+        # proven where the new last entry comes no later than the old one (always, where the old was nothing)
+        proven = ~_before(bound, bound_slot, distance[:, -1], index[:, -1])
         return slots[proven], index[proven], distance[proven]
 
     def _search_lists(self, key: KeyName, slots: th.Tensor, episode: th.Tensor, step: th.Tensor) -> None:
         """Search the lists of ``slots`` afresh (their episode from their own step on excluded)."""
         length = self.n_neighbors + _CACHE_SLACK
         found = self.nearest(self._key_table(key)[slots], key, length + 1, episode, step)
-        index = found.index.masked_fill(~found.valid, -1)
-        self.cache_index[key][slots] = index[:, :length]
-        self.cache_distance[key][slots] = found.distance[:, :length]
-        self.cache_bound[key][slots] = found.distance[:, length]
-        self.cache_bound_slot[key][slots] = index[:, length]
+        self._set_lists(key, slots, found.index.masked_fill(~found.valid, -1), found.distance)
         self.indexes[key].raise_reach(slots)
+
+    def _set_lists(self, key: KeyName, slots: th.Tensor, index: th.Tensor, distance: th.Tensor) -> None:
+        """Keep the length + 1 nearest ``(index, distance)`` of ``slots`` as their lists: the first ``length``
+        entries, and the last as the bound and its slot."""
+        length = self.n_neighbors + _CACHE_SLACK
+        self.cache_index[key][slots] = index[:, :length]
+        self.cache_distance[key][slots] = distance[:, :length]
+        self.cache_bound[key][slots] = distance[:, length]
+        self.cache_bound_slot[key][slots] = index[:, length]
 
     def _search_lists_by_cell(self, key: KeyName, slots: th.Tensor) -> None:
         """:meth:`_search_lists` for slots spread over the memory: those of one cell are searched together
@@ -713,22 +707,20 @@ class EpisodicMemory:
         for name in _STORED:
             getattr(memory, name)[:rows] = state[name].to(memory.device)
         memory.n_rows_written = rows
+        memory.next_episode_id = int(state["next_episode_id"])
+        memory.start_new_episodes()
+        if not all(f"cache_bound_slot_{key}" in state for key in cached_keys):
+            # saved before the lists kept their bound's slot: search them afresh
+            memory.rebuild_neighbor_cache()
+            return memory
         for key in cached_keys:
-            memory.cache_index[key][: memory.n_slots] = state[f"cache_index_{key}"].to(memory.device)
-            memory.cache_distance[key][: memory.n_slots] = state[f"cache_distance_{key}"].to(memory.device)
-            memory.cache_bound[key][: memory.n_slots] = state[f"cache_bound_{key}"].to(memory.device)
+            for table in ("cache_index", "cache_distance", "cache_bound", "cache_bound_slot"):
+                getattr(memory, table)[key][: memory.n_slots] = state[f"{table}_{key}"].to(memory.device)
             index = memory.indexes[key]
             index.n_keys = memory.n_slots
             index.indexed[: memory.n_slots] = True
             if index.n_keys >= index.min_keys:
                 index.fit()
-        memory.next_episode_id = int(state["next_episode_id"])
-        memory.start_new_episodes()
-        if all(f"cache_bound_slot_{key}" in state for key in cached_keys):
-            for key in cached_keys:
-                memory.cache_bound_slot[key][: memory.n_slots] = state[f"cache_bound_slot_{key}"].to(memory.device)
-        else:  # saved before the lists kept their bound's slot: search them afresh
-            memory.rebuild_neighbor_cache()
         return memory
 
 
