@@ -625,9 +625,10 @@ def _write_differences(differences: list[dict], out_dir: Path) -> tuple[list[Pat
         p_value = "–" if np.isnan(row["p_value"]) else f"{row['p_value']:.3f}"
         pair, runs = f"{row['x']} - {row['y']}", f"{row['n_x']} vs {row['n_y']}"
         table.append(f"| {row['env']} | {pair} | {runs} | {row['difference']:+.1f} | {interval} | {p_value} |")
-    (out_dir / "differences.md").write_text("\n".join(table) + "\n")
+    text = "\n".join(table) + "\n"
+    (out_dir / "differences.md").write_text(text)
     lines = ["### Per task: differences of final performance (Welch's t-test, two-sided; CI of the difference)", ""]
-    lines += ["No interval or p-value where a side has fewer than 2 runs.", "", (out_dir / "differences.md").read_text()]
+    lines += ["No interval or p-value where a side has fewer than 2 runs.", "", text]
     return [_write_csv(out_dir / "differences.csv", differences), out_dir / "differences.md"], lines
 
 
