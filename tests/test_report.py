@@ -368,3 +368,19 @@ def test_a_task_with_fewer_seeds_stays_out_of_the_pool():
     assert pool.envs == ["Hopper-v5"] and pool.seeds == [0, 1, 2]
     seed_zero = {key: value for key, value in finals.items() if key[2] == 0}
     assert stats.score_pool(seed_zero, variants, stats.PAPER_TASKS) is None
+
+
+def test_the_intervals_are_the_same_whatever_numpys_global_state():
+    """rliable's bootstrap of pairs draws from NumPy's global generator; the report's intervals must not depend
+    on what ran before, and the global generator is left as it was."""
+    from sb3_ersac.study import stats
+
+    rng = np.random.default_rng(5)
+    finals = {("Hopper-v5", variant, seed): float(rng.normal()) for variant in stats.POOLED_VARIANTS for seed in range(5)}
+    pool = stats.score_pool(finals, stats.POOLED_VARIANTS, stats.PAPER_TASKS)
+    results = []
+    for global_seed in (0, 1):
+        np.random.seed(global_seed)
+        results.append((stats.improvement_rows(pool, reps=200), stats.iqm_rows(pool, reps=200)))
+        assert np.array_equal(np.random.get_state()[1], np.random.RandomState(global_seed).get_state()[1])
+    assert results[0] == results[1]

@@ -82,12 +82,19 @@ def _estimates(
     score_dict: dict, function: Callable[..., np.ndarray], reps: int, seed: int
 ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """rliable's point estimates and stratified-bootstrap percentile CIs (runs resampled within each task)."""
-    with warnings.catch_warnings():
-        # rliable 1.2 hands arch the RandomState that arch now asks for under another keyword; same draws
-        warnings.filterwarnings("ignore", "random_state is deprecated", FutureWarning)
-        return rly.get_interval_estimates(
-            score_dict, function, reps=reps, confidence_interval_size=CONFIDENCE, random_state=np.random.RandomState(seed)
-        )
+    # rliable 1.2's bootstrap of pairs (probability of improvement) draws from NumPy's global generator, not from
+    # random_state: seed that too, for this call only, so the same study gives the same intervals in every run.
+    global_state = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        with warnings.catch_warnings():
+            # rliable 1.2 hands arch the RandomState that arch now asks for under another keyword; same draws
+            warnings.filterwarnings("ignore", "random_state is deprecated", FutureWarning)
+            return rly.get_interval_estimates(
+                score_dict, function, reps=reps, confidence_interval_size=CONFIDENCE, random_state=np.random.RandomState(seed)
+            )
+    finally:
+        np.random.set_state(global_state)
 
 
 def iqm_rows(pool: ScorePool, reps: int = 2000, seed: int = 0) -> list[dict]:
