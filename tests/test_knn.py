@@ -78,6 +78,36 @@ def test_memory_chooses_the_true_nearest_far_from_the_origin(offset, cached):
         assert found.index[b].tolist() == float64_knn(keys, keys[slot], 2, eligible)
 
 
+@pytest.mark.parametrize("data", ["walk", "ties"])
+def test_spread_queries_reading_their_own_cells_equal_brute_force(data, monkeypatch):
+    """Spread queries whose first cells do not settle them read each its own needed cells' members
+    (not their union, which is most of the memory): the same neighbours and distances, bit for bit, as a
+    brute force, also far from the origin and where ties reach past the shortlist."""
+    rng = np.random.default_rng(7)
+    n = 4000
+    # ten walks far apart, each far from the origin: queries in one need none of the rest
+    keys = np.concatenate([walk(rng, n // 10, 10, 100.0 + 5 * i, 0.05) for i in range(10)])
+    if data == "ties":  # groups of 20 equal keys: more ties at the K-th than the shortlist holds
+        keys = keys[np.arange(n) - np.arange(n) % 20]
+    keys = th.as_tensor(keys)
+    episode, step = th.as_tensor(np.arange(n) // 40), th.as_tensor(np.arange(n) % 40)
+    cells = CellIndex(keys, cell_size=16, min_keys=64, probe=1)
+    cells.update(th.arange(n), n)
+    calls = []
+    own_cells = CellIndex._search_own_cells
+    monkeypatch.setattr(CellIndex, "_search_own_cells", lambda self, *args: calls.append(1) or own_cells(self, *args))
+    slots = th.as_tensor(rng.choice(n, 128, replace=False))
+    exclusion = Exclusion(episode, step, episode[slots], step[slots])
+    for k in (2, 5):
+        found = cells.search(keys[slots], k, exclusion)
+        reference = k_nearest(keys, keys[slots], th.arange(n), k, exclusion)
+        assert th.equal(found[0], reference[0]) and th.equal(found[1], reference[1])
+    assert calls, "the spread batch should read its own cells"
+    for b in range(0, 128, 8):
+        eligible = ~((episode == episode[slots[b]]) & (step >= step[slots[b]])).numpy()
+        assert found[0][b].tolist() == float64_knn(keys.numpy(), keys[slots[b]].numpy(), 5, eligible)
+
+
 @pytest.mark.parametrize("data", ["spread", "clustered", "ties"])
 def test_cell_search_equals_brute_force_with_exclusions(data):
     rng = np.random.default_rng(1)

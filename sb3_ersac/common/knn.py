@@ -35,6 +35,9 @@ _BLOCK_ELEMENTS = 1 << 22
 _EXACT_ELEMENTS = 1 << 18
 # Relative slack on the triangle-inequality bounds: larger than float32 rounding of the distances.
 _BOUND_SLACK = 1e-5
+# Where queries need different cells, they read their union together only while that costs at most this
+# many shared candidates for each of their own (a gathered exact distance against a row of a BLAS product).
+_OWN_READ_COST = 8
 
 
 @dataclass
@@ -355,13 +358,75 @@ class CellIndex:
             unread_lower = lower.scatter(1, probed, math.inf)
             unsettled = (unread_lower <= distance[:, k - 1 : k]).any(1) | crowded
         rows = th.nonzero(unsettled).flatten()
-        if rows.numel():  # read every cell that might hold a nearer key for one of them, all together
-            needed = th.nonzero((lower[rows] <= distance[rows, k - 1 : k]).any(0)).flatten()
+        if rows.numel():  # read every cell that might hold a nearer key
+            limit = distance[rows, k - 1]
             row_exclusion = None if exclusion is None else exclusion.rows(rows)
-            index[rows], distance[rows] = k_nearest(
-                self.keys, queries[rows], self._members_of(needed)[0], k, row_exclusion
-            )
+            index[rows], distance[rows] = self._search_needed(queries[rows], limit, lower[rows], k, row_exclusion)
         return index, distance
+
+    def _search_needed(
+        self, queries: th.Tensor, limit: th.Tensor, lower: th.Tensor, k: int, exclusion: Exclusion | None
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """The K nearest of each query, whose K-th is known to be at most ``limit``: among the members of
+        the cells whose ``lower`` bound (``(B, cells)``) is within it.
+
+        Where the queries need much the same cells, they read their union together (one matrix product).
+        Where they are spread, the union is most of the memory (in 10-d keys a query needs about 90 cells of
+        2 500 at 100k, and 128 spread queries about all of them), so each reads only its own cells' members,
+        by exact distance."""
+        need = lower <= limit.unsqueeze(1)
+        union = need.any(0)
+        own_members = int((need * self.count).sum())
+        union_members = int(self.count[union].sum())
+        # a shared candidate costs a row of one BLAS product, an own one a gathered distance: about 8 times more
+        if queries.shape[0] * union_members <= _OWN_READ_COST * own_members:
+            return k_nearest(self.keys, queries, self._members_of(th.nonzero(union).flatten())[0], k, exclusion)
+        index = th.full((queries.shape[0], k), -1, dtype=th.long, device=queries.device)
+        distance = th.full((queries.shape[0], k), math.inf, device=queries.device)
+        per_row = (need * self.count).sum(1)
+        block = _BLOCK_ELEMENTS // self.keys.shape[1]
+        start = 0
+        while start < queries.shape[0]:  # rows a chunk at a time, so the candidates stay within a block
+            stop = start + max(1, int(th.searchsorted(th.cumsum(per_row[start:], 0), block, right=True)))
+            chunk = slice(start, stop)
+            chunk_exclusion = None if exclusion is None else exclusion.rows(th.arange(start, stop, device=need.device))
+            index[chunk], distance[chunk] = self._search_own_cells(
+                queries[chunk], limit[chunk], need[chunk], k, chunk_exclusion
+            )
+            start = stop
+        return index, distance
+
+    def _search_own_cells(
+        self, queries: th.Tensor, limit: th.Tensor, need: th.Tensor, k: int, exclusion: Exclusion | None
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """:meth:`_search_needed` where each query reads only the members of its own needed cells, and of
+        those only the keys that ``| |q - c| - |k - c| |`` (a lower bound on ``|q - k|``) leaves within the limit."""
+        assert self.centres is not None  # only searched through cells once they are fitted
+        batch = queries.shape[0]
+        pair_row, pair_cell = th.nonzero(need, as_tuple=True)
+        to_cell = (queries[pair_row] - self.centres[pair_cell]).norm(dim=1)
+        slots, pair = self._members_of(pair_cell)
+        gap = (to_cell[pair] - self.to_centre[slots]).abs() * (1 - _BOUND_SLACK) - 1e-6
+        near = gap <= limit[pair_row[pair]]
+        slots, pair = slots[near], pair[near]
+        row = pair_row[pair]  # nondecreasing: nonzero lists the pairs row by row, _members_of keeps their order
+        slot_distance = exact_distance(self.keys, slots.unsqueeze(1), queries[row])[:, 0]
+        if exclusion is not None:
+            own = exclusion.slot_episode[slots] == exclusion.episode[row]
+            slot_distance.masked_fill_(own & (exclusion.slot_step[slots] >= exclusion.from_step[row]), math.inf)
+        count = th.bincount(row, minlength=batch)
+        position = th.arange(row.numel(), device=row.device) - (th.cumsum(count, 0) - count)[row]
+        width = max(1, int(count.max()))
+        candidates = th.full((batch, width), -1, dtype=th.long, device=queries.device)
+        distance = th.full((batch, width), math.inf, device=queries.device)
+        candidates[row, position], distance[row, position] = slots, slot_distance
+        index, found, crowded = _shortlist_each(candidates, distance, k)
+        tied = th.nonzero(crowded).flatten()
+        if tied.numel():  # ties past the shortlist: those rows read their cells together, ties decided by k_nearest
+            cells = th.nonzero(need[tied].any(0)).flatten()
+            tied_exclusion = None if exclusion is None else exclusion.rows(tied)
+            index[tied], found[tied] = k_nearest(self.keys, queries[tied], self._members_of(cells)[0], k, tied_exclusion)
+        return index, found
 
     def _search_each(
         self, queries: th.Tensor, probed: th.Tensor, k: int, exclusion: Exclusion | None
@@ -375,17 +440,7 @@ class CellIndex:
         if exclusion is not None:
             ineligible |= exclusion.mask_each(candidates)
         distance = exact_distance(self.keys, candidates, queries).masked_fill_(ineligible, math.inf)
-        n_keep = min(k + _SHORTLIST_MARGIN, distance.shape[1])
-        top = th.topk(distance, n_keep, dim=1, largest=False)
-        shortlist = th.gather(candidates, 1, top.indices).masked_fill_(th.isinf(top.values), -1)
-        shortlist, shortlist_distance = sort_neighbors(shortlist, top.values)
-        index = th.full((batch, k), -1, dtype=th.long, device=queries.device)
-        found = th.full((batch, k), math.inf, device=queries.device)
-        m = min(k, n_keep)
-        index[:, :m], found[:, :m] = shortlist[:, :m], shortlist_distance[:, :m]
-        last, kth = shortlist_distance[:, -1], found[:, k - 1]
-        crowded = th.isfinite(last) & (last <= kth * (1 + _BOUND_SLACK) + 1e-30) & (n_keep < distance.shape[1])
-        return index, found, crowded
+        return _shortlist_each(candidates, distance, k)
 
     def recompute_reach(self) -> None:
         """Every cell's reach from its members' current ball radii (after radii shrank or were all reset)."""
@@ -432,6 +487,24 @@ class CellIndex:
         distance = exact_distance(self.keys, slots.unsqueeze(1), queries[rows])[:, 0]
         inside = distance <= radius[slots]
         return rows[inside], slots[inside], distance[inside]
+
+
+def _shortlist_each(candidates: th.Tensor, distance: th.Tensor, k: int) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+    """The K nearest of each row's own ``candidates`` (``-1`` or ``inf``: none) by their exact ``distance``,
+    sorted, and which rows are *crowded*: their last shortlisted candidate ties the K-th, so candidates
+    past the shortlist may tie it too (those rows must be decided by a search that sees every tie)."""
+    batch = candidates.shape[0]
+    n_keep = min(k + _SHORTLIST_MARGIN, distance.shape[1])
+    top = th.topk(distance, n_keep, dim=1, largest=False)
+    shortlist = th.gather(candidates, 1, top.indices).masked_fill_(th.isinf(top.values), -1)
+    shortlist, shortlist_distance = sort_neighbors(shortlist, top.values)
+    index = th.full((batch, k), -1, dtype=th.long, device=candidates.device)
+    found = th.full((batch, k), math.inf, device=candidates.device)
+    m = min(k, n_keep)
+    index[:, :m], found[:, :m] = shortlist[:, :m], shortlist_distance[:, :m]
+    last, kth = shortlist_distance[:, -1], found[:, k - 1]
+    crowded = th.isfinite(last) & (last <= kth * (1 + _BOUND_SLACK) + 1e-30) & (n_keep < distance.shape[1])
+    return index, found, crowded
 
 
 def rank_in_group(group: th.Tensor, count: th.Tensor) -> th.Tensor:

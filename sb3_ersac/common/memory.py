@@ -428,7 +428,7 @@ class EpisodicMemory:
                 self._set_lists(key, slots, index, distance)
                 self.indexes[key].raise_reach(slots)
                 unsearched = new[~th.isin(new, slots)]
-            self._search_lists_by_cell(key, unsearched)
+            self._search_lists_of(key, unsearched)
             self._enter_lists(key, new, episode)
 
     def _keep_act_search(self, written: th.Tensor, state_keys: th.Tensor) -> None:
@@ -482,17 +482,9 @@ class EpisodicMemory:
         self.cache_bound[key][slots] = distance[:, length]
         self.cache_bound_slot[key][slots] = index[:, length]
 
-    def _search_lists_by_cell(self, key: KeyName, slots: th.Tensor) -> None:
-        """:meth:`_search_lists` for slots spread over the memory: those of one cell are searched together
-        (they share their candidates); without cells, all at once."""
-        index = self.indexes[key]
-        if not index.active:
-            self._search_lists(key, slots, *self.slot_meta(slots))
-            return
-        cells = index.cell_of[slots]
-        order = th.argsort(cells, stable=True)
-        slots, cells = slots[order], cells[order]
-        for group in th.split(slots, th.unique_consecutive(cells, return_counts=True)[1].tolist()):
+    def _search_lists_of(self, key: KeyName, slots: th.Tensor) -> None:
+        """:meth:`_search_lists` for any set of slots, a few hundred at a time (each query reads its own cells)."""
+        for group in slots.split(512):
             self._search_lists(key, group, *self.slot_meta(group))
 
     @contextmanager
@@ -552,7 +544,7 @@ class EpisodicMemory:
         distance[rows] = th.gather(distance[rows].masked_fill(held, math.inf), 1, order)
         short = rows[(index[rows, : self.n_neighbors] < 0).any(1) & th.isfinite(bound[rows])]
         if short.numel():
-            self._search_lists_by_cell(key, short)
+            self._search_lists_of(key, short)
 
     def _enter_lists(self, key: KeyName, new: th.Tensor, episode: th.Tensor) -> None:
         """Put each new slot into the lists whose bound it comes before (nearer, or as near and a lower slot
