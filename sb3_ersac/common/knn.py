@@ -54,23 +54,29 @@ class Exclusion:
 
     def mask(self, candidates: th.Tensor) -> th.Tensor:
         """``(B, M)`` bool: True where query ``b`` may not choose ``candidates[m]``."""
-        own = self.slot_episode[candidates].unsqueeze(0) == self.episode.unsqueeze(1)
-        later = self.slot_step[candidates].unsqueeze(0) >= self.from_step.unsqueeze(1)
+        own = take(self.slot_episode, candidates).unsqueeze(0) == self.episode.unsqueeze(1)
+        later = take(self.slot_step, candidates).unsqueeze(0) >= self.from_step.unsqueeze(1)
         return own & later
 
     def mask_each(self, candidates: th.Tensor) -> th.Tensor:
         """Like :meth:`mask`, for candidates of one row per query, ``(B, M)``."""
-        own = self.slot_episode[candidates] == self.episode.unsqueeze(1)
-        later = self.slot_step[candidates] >= self.from_step.unsqueeze(1)
+        own = take(self.slot_episode, candidates) == self.episode.unsqueeze(1)
+        later = take(self.slot_step, candidates) >= self.from_step.unsqueeze(1)
         return own & later
 
     def rows(self, rows: th.Tensor) -> Exclusion:
         return Exclusion(self.slot_episode, self.slot_step, self.episode[rows], self.from_step[rows])
 
 
+def take(table: th.Tensor, index: th.Tensor) -> th.Tensor:
+    """``table[index]`` (rows of ``table`` for an index of any shape) through ``index_select``, which on the
+    CPU gathers large index sets 2-4 times faster than advanced indexing (same values)."""
+    return table.index_select(0, index.reshape(-1)).view(*index.shape, *table.shape[1:])
+
+
 def exact_distance(keys: th.Tensor, index: th.Tensor, queries: th.Tensor) -> th.Tensor:
     """``|q_b - k_index[b, j]|`` for ``index (B, L)``: the one formula every distance handed on comes from."""
-    return (keys[index] - queries.unsqueeze(1)).norm(dim=-1)
+    return (take(keys, index) - queries.unsqueeze(1)).norm(dim=-1)
 
 
 def may_be_within(queries: th.Tensor, keys: th.Tensor, limit: th.Tensor) -> th.Tensor:
@@ -165,7 +171,7 @@ def _float64_shortlist(
     block = max(1, _BLOCK_ELEMENTS // batch)
     for start in range(0, candidates.numel(), block):
         slots = candidates[start : start + block]
-        stored = keys[slots].double() - origin
+        stored = take(keys, slots).double() - origin
         score = th.addmm((stored * stored).sum(1).unsqueeze(0), centred, stored.T, alpha=-2.0)
         if exclusion is not None:
             score.masked_fill_(exclusion.mask(slots), math.inf)
@@ -330,7 +336,7 @@ class CellIndex:
         lengths = self.count[cells]
         owner = th.repeat_interleave(th.arange(cells.numel(), device=cells.device), lengths)
         offset = th.arange(owner.numel(), device=cells.device) - (th.cumsum(lengths, 0) - lengths)[owner]
-        slots = self.members[cells[owner], offset]
+        slots = take(self.members.view(-1), take(cells, owner) * self.members.shape[1] + offset)
         held = slots >= 0
         return slots[held], owner[held]
 
@@ -404,16 +410,17 @@ class CellIndex:
         assert self.centres is not None  # only searched through cells once they are fitted
         batch = queries.shape[0]
         pair_row, pair_cell = th.nonzero(need, as_tuple=True)
-        to_cell = (queries[pair_row] - self.centres[pair_cell]).norm(dim=1)
+        to_cell = (take(queries, pair_row) - take(self.centres, pair_cell)).norm(dim=1)
         slots, pair = self._members_of(pair_cell)
-        gap = (to_cell[pair] - self.to_centre[slots]).abs() * (1 - _BOUND_SLACK) - 1e-6
-        near = gap <= limit[pair_row[pair]]
+        gap = (take(to_cell, pair) - take(self.to_centre, slots)).abs() * (1 - _BOUND_SLACK) - 1e-6
+        near = gap <= take(limit, take(pair_row, pair))
         slots, pair = slots[near], pair[near]
-        row = pair_row[pair]  # nondecreasing: nonzero lists the pairs row by row, _members_of keeps their order
-        slot_distance = exact_distance(self.keys, slots.unsqueeze(1), queries[row])[:, 0]
+        row = take(pair_row, pair)  # nondecreasing: nonzero lists the pairs row by row, _members_of keeps their order
+        slot_distance = exact_distance(self.keys, slots.unsqueeze(1), take(queries, row))[:, 0]
         if exclusion is not None:
-            own = exclusion.slot_episode[slots] == exclusion.episode[row]
-            slot_distance.masked_fill_(own & (exclusion.slot_step[slots] >= exclusion.from_step[row]), math.inf)
+            own = take(exclusion.slot_episode, slots) == take(exclusion.episode, row)
+            later = take(exclusion.slot_step, slots) >= take(exclusion.from_step, row)
+            slot_distance.masked_fill_(own & later, math.inf)
         count = th.bincount(row, minlength=batch)
         position = th.arange(row.numel(), device=row.device) - (th.cumsum(count, 0) - count)[row]
         width = max(1, int(count.max()))
@@ -434,7 +441,7 @@ class CellIndex:
         """The K nearest of each query among the members of its own ``probed`` cells, by exact distance,
         and which rows are *crowded* (their last kept candidate ties the K-th: decided elsewhere)."""
         batch = queries.shape[0]
-        candidates = self.members[probed].reshape(batch, -1)
+        candidates = take(self.members, probed).reshape(batch, -1)
         ineligible = candidates < 0
         candidates = candidates.clamp_min(0)
         if exclusion is not None:
@@ -475,8 +482,8 @@ class CellIndex:
                 near = to_cells * (1 - _BOUND_SLACK) - 1e-6 <= self.reach * (1 + _BOUND_SLACK)
                 rows, cells = th.nonzero(near, as_tuple=True)
                 slots, pair = self._members_of(cells)
-                gap = (to_cells[rows, cells][pair] - self.to_centre[slots]).abs() * (1 - _BOUND_SLACK) - 1e-6
-                keep = gap <= radius[slots]
+                gap = (take(to_cells[rows, cells], pair) - take(self.to_centre, slots)).abs() * (1 - _BOUND_SLACK) - 1e-6
+                keep = gap <= take(radius, slots)
                 found.append((rows[pair][keep] + start, slots[keep]))
         else:
             slots = self._indexed_slots()

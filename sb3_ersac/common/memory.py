@@ -20,7 +20,7 @@ from typing import Literal
 
 import torch as th
 
-from sb3_ersac.common.knn import CellIndex, Exclusion, k_nearest, may_be_within, rank_in_group, sort_neighbors
+from sb3_ersac.common.knn import CellIndex, Exclusion, k_nearest, may_be_within, rank_in_group, sort_neighbors, take
 
 WEIGHTINGS = ("softmin", "inverse", "uniform")
 KeyName = Literal["state", "state_action"]
@@ -229,7 +229,7 @@ class EpisodicMemory:
 
     def slot_meta(self, flat_index: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """Episode id and step of flat slot indices."""
-        return self.episode.view(-1)[flat_index], self.step.view(-1)[flat_index]
+        return take(self.episode.view(-1), flat_index), take(self.step.view(-1), flat_index)
 
     def keys(self, key: KeyName) -> th.Tensor:
         """All stored keys of one kind, flat: ``(n_slots, key_dim)``."""
@@ -289,17 +289,17 @@ class EpisodicMemory:
             episode, step = self.slot_meta(slots)
             return self.nearest(self._key_table(key)[slots], key, k, episode, step)
         # Lists are kept sorted, with the exact distances that a search would compute.
-        index, distance = self.cache_index[key][slots], self.cache_distance[key][slots]
+        index, distance = take(self.cache_index[key], slots), take(self.cache_distance[key], slots)
         if not self._pending.numel():
             return Neighbors(index=index[:, :k].clamp_min(0), distance=distance[:, :k], valid=index[:, :k] >= 0)
         # The lists know the memory as of the last catch-up: drop the slots rewritten since, add the
         # pending writes' exact distances, keep the K nearest.
         episode, step = self.slot_meta(slots)
-        gone = (index >= 0) & self._stale[index.clamp_min(0)]
+        gone = (index >= 0) & take(self._stale, index.clamp_min(0))
         index, distance = index.masked_fill(gone, -1), distance.masked_fill(gone, math.inf)
         left = (index >= 0).sum(1)
         index, distance = _first_k(index, distance, k)
-        queries = self._key_table(key)[slots]
+        queries = take(self._key_table(key), slots)
         self._merge_pending(key, queries, index, distance, episode, step)
         # A slot written since has no list yet; a list left with fewer than K (and not every eligible
         # slot) may miss one: search those afresh.
@@ -533,7 +533,7 @@ class EpisodicMemory:
         where fewer than K remain."""
         index, distance, bound = self.cache_index[key], self.cache_distance[key], self.cache_bound[key]
         table = index[: self.n_slots]
-        held = gone[table.clamp_min(0)] & (table >= 0)  # one gather over the lists: cheaper than any search
+        held = take(gone, table.clamp_min(0)) & (table >= 0)  # one gather over the lists: cheaper than any search
         rows = th.nonzero(held.any(1)).flatten()
         if rows.numel() == 0:
             return
@@ -595,8 +595,7 @@ class EpisodicMemory:
         offsets = th.arange(length, device=self.device)
         # Flat slot of step j of a trajectory: j rows later in the same column, around the ring.
         flat = (neighbors.index.unsqueeze(-1) + offsets * n_cols) % (self.capacity * n_cols)  # (B, K, d)
-        episode = self.episode.view(-1)[flat]
-        step = self.step.view(-1)[flat]
+        episode, step = self.slot_meta(flat)
         mask = neighbors.valid.unsqueeze(-1) & (episode == episode[..., :1]) & (step == step[..., :1] + offsets)
         if cut_episode is not None and cut_from_step is not None:
             future = (episode == cut_episode.view(-1, 1, 1)) & (step >= cut_from_step.view(-1, 1, 1))
@@ -605,11 +604,10 @@ class EpisodicMemory:
         weight = mask.to(th.float32)
         observations = actions = None
         if with_states:
-            observations = self.observations.view(-1, self.obs_dim)[flat] * weight.unsqueeze(-1)
-            actions = self.actions.view(-1, self.action_dim)[flat] * weight.unsqueeze(-1)
-        return Trajectories(
-            observations=observations, actions=actions, rewards=self.rewards.view(-1)[flat] * weight, mask=mask
-        )
+            observations = take(self.observations.view(-1, self.obs_dim), flat) * weight.unsqueeze(-1)
+            actions = take(self.actions.view(-1, self.action_dim), flat) * weight.unsqueeze(-1)
+        rewards = take(self.rewards.view(-1), flat) * weight
+        return Trajectories(observations=observations, actions=actions, rewards=rewards, mask=mask)
 
     def discounted_returns(self, trajectories: Trajectories, horizon: int) -> tuple[th.Tensor, th.Tensor]:
         """``G_n = sum_{j < horizon} gamma^j r_{n+j}`` over the valid steps; ``(B, K)`` and validity."""
