@@ -38,6 +38,9 @@ _BOUND_SLACK = 1e-5
 # Where queries need different cells, they read their union together only while that costs at most this
 # many shared candidates for each of their own (a gathered exact distance against a row of a BLAS product).
 _OWN_READ_COST = 8
+# Up to this many queries, a search first reads this many times its probe of cells.
+_FEW_QUERIES = 4
+_FEW_QUERIES_PROBE = 8
 
 
 @dataclass
@@ -352,7 +355,9 @@ class CellIndex:
             return k_nearest(self.keys, queries, self._indexed_slots(), k, exclusion)
         lower = self._lower_bounds(queries)
         n_cells = lower.shape[1]
-        probed = th.topk(lower, min(self.probe, n_cells), dim=1, largest=False).indices
+        # a few queries (acting) read more cells at first: most are then settled without a second read
+        probe = self.probe * _FEW_QUERIES_PROBE if queries.shape[0] <= _FEW_QUERIES else self.probe
+        probed = th.topk(lower, min(probe, n_cells), dim=1, largest=False).indices
         cells = th.unique(probed)
         if cells.numel() <= 4 * probed.shape[1]:
             index, distance = k_nearest(self.keys, queries, self._members_of(cells)[0], k, exclusion)
