@@ -2,7 +2,7 @@
 
     python benchmarks/speed.py                        # Hopper-v5, 100k stored transitions
     python benchmarks/speed.py --base crossq --steps 60 --chunk 30 --part-repeats 5   # ER-CrossQ vs CrossQ (also td3, tqc)
-    python benchmarks/speed.py --fill 1000000 --buffer-size 1000000
+    python benchmarks/speed.py --fill 1000000 --buffer-size 1000000   # glibc's mmap threshold pinned (--mmap-threshold)
     python benchmarks/speed.py --device cuda
     python benchmarks/speed.py --retrieval-only --sizes 10000 100000 1000000   # the memory alone, per size
 
@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import ctypes
 import json
 import platform
 import resource
@@ -253,6 +254,18 @@ def retrieval_benchmark(args: argparse.Namespace) -> dict:
             "sizes": results}  # fmt: skip
 
 
+def pin_mmap_threshold(size: int) -> bool:
+    """Pin glibc's mmap threshold, as ``MALLOC_MMAP_THRESHOLD_`` does, so that freed blocks above ``size`` go back
+    to the system. glibc's default raises the threshold to each large block freed, after which such blocks come
+    from the heap, which grew here without bound: building the lists of a 300k memory left 5.9 GB resident
+    (0.74 GB pinned at 1 MiB), and the 1M benchmark ran out of the machine's 24 GB. True where it was set."""
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:  # not glibc
+        return False
+    return bool(libc.mallopt(-3, size))  # -3: M_MMAP_THRESHOLD
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="Hopper-v5")
@@ -278,11 +291,21 @@ def main() -> None:
     )
     parser.add_argument("--retrieval-only", action="store_true")
     parser.add_argument("--sizes", type=int, nargs="+", default=[10_000, 100_000, 1_000_000])
+    parser.add_argument(
+        "--mmap-threshold",
+        type=int,
+        default=None,
+        help="pin glibc's mmap threshold at this many bytes (0: glibc's default; default: 1 MiB from 300 000 stored keys)",
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args()
     th.set_num_threads(args.threads)
+    largest = max(args.sizes) if args.retrieval_only else args.fill
+    threshold = args.mmap_threshold if args.mmap_threshold is not None else (1 << 20 if largest >= 300_000 else 0)
+    pinned = threshold > 0 and pin_mmap_threshold(threshold)
 
     result = retrieval_benchmark(args) if args.retrieval_only else train_benchmark(args)
+    result["mmap_threshold"] = threshold if pinned else None
     if args.json:
         print(json.dumps(result))
         return

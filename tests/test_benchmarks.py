@@ -3,6 +3,7 @@
 A tiny budget: this checks the script, not the speed (timings belong in the benchmark's own runs)."""
 
 import json
+import platform
 import subprocess
 import sys
 from pathlib import Path
@@ -21,6 +22,7 @@ def run_speed(*args: str) -> dict:
 def test_training_benchmark_reports_both_agents_and_their_ratio():
     result = run_speed("--env", "Pendulum-v1", "--fill", "600", "--buffer-size", "500", "--steps", "40", "--chunk", "20")
     assert result["stored_transitions"] == 500  # the ring wrapped: the timed writes overwrite
+    assert result["mmap_threshold"] is None  # glibc's default below 300 000 stored keys
     assert result["ratio"] == pytest.approx(result["sac_steps_per_s"] / result["ersac_steps_per_s"])
     for name in ("sac", "ersac"):
         for part in ("act", "store", "act_store", "sample", "update"):
@@ -38,5 +40,7 @@ def test_training_benchmark_of_another_base():
 
 
 def test_retrieval_benchmark_reports_each_size():
-    result = run_speed("--retrieval-only", "--sizes", "300", "600")
+    result = run_speed("--retrieval-only", "--sizes", "300", "600", "--mmap-threshold", str(1 << 20))
     assert set(result["sizes"]) == {"300", "600"}
+    if platform.libc_ver()[0] == "glibc":
+        assert result["mmap_threshold"] == 1 << 20
