@@ -387,14 +387,14 @@ class CellIndex:
         by exact distance."""
         need = lower <= limit.unsqueeze(1)
         union = need.any(0)
-        own_members = int((need * self.count).sum())
+        per_row = (need * self.count).sum(1)
+        own_members = int(per_row.sum())
         union_members = int(self.count[union].sum())
         # a shared candidate costs a row of one BLAS product, an own one a gathered distance: about 8 times more
         if queries.shape[0] * union_members <= _OWN_READ_COST * own_members:
             return k_nearest(self.keys, queries, self._members_of(th.nonzero(union).flatten())[0], k, exclusion)
         index = th.full((queries.shape[0], k), -1, dtype=th.long, device=queries.device)
         distance = th.full((queries.shape[0], k), math.inf, device=queries.device)
-        per_row = (need * self.count).sum(1)
         block = _BLOCK_ELEMENTS // self.keys.shape[1]
         start = 0
         while start < queries.shape[0]:  # rows a chunk at a time, so the candidates stay within a block
@@ -423,9 +423,7 @@ class CellIndex:
         row = take(pair_row, pair)  # nondecreasing: nonzero lists the pairs row by row, _members_of keeps their order
         slot_distance = exact_distance(self.keys, slots.unsqueeze(1), take(queries, row))[:, 0]
         if exclusion is not None:
-            own = take(exclusion.slot_episode, slots) == take(exclusion.episode, row)
-            later = take(exclusion.slot_step, slots) >= take(exclusion.from_step, row)
-            slot_distance.masked_fill_(own & later, math.inf)
+            slot_distance.masked_fill_(exclusion.rows(row).mask_each(slots.unsqueeze(1))[:, 0], math.inf)
         count = th.bincount(row, minlength=batch)
         position = th.arange(row.numel(), device=row.device) - (th.cumsum(count, 0) - count)[row]
         width = max(1, int(count.max()))
