@@ -412,25 +412,8 @@ class CellIndex:
     ) -> tuple[th.Tensor, th.Tensor]:
         """:meth:`_search_needed` where each query reads only the members of its own needed cells, and of
         those only the keys that ``| |q - c| - |k - c| |`` (a lower bound on ``|q - k|``) leaves within the limit."""
-        assert self.centres is not None  # only searched through cells once they are fitted
-        batch = queries.shape[0]
         pair_row, pair_cell = th.nonzero(need, as_tuple=True)
-        to_cell = (take(queries, pair_row) - take(self.centres, pair_cell)).norm(dim=1)
-        slots, pair = self._members_of(pair_cell)
-        gap = (take(to_cell, pair) - take(self.to_centre, slots)).abs() * (1 - _BOUND_SLACK) - 1e-6
-        near = gap <= take(limit, take(pair_row, pair))
-        slots, pair = slots[near], pair[near]
-        row = take(pair_row, pair)  # nondecreasing: nonzero lists the pairs row by row, _members_of keeps their order
-        slot_distance = exact_distance(self.keys, slots.unsqueeze(1), take(queries, row))[:, 0]
-        if exclusion is not None:
-            slot_distance.masked_fill_(exclusion.rows(row).mask_each(slots.unsqueeze(1))[:, 0], math.inf)
-        count = th.bincount(row, minlength=batch)
-        position = th.arange(row.numel(), device=row.device) - (th.cumsum(count, 0) - count)[row]
-        width = max(1, int(count.max()))
-        candidates = th.full((batch, width), -1, dtype=th.long, device=queries.device)
-        distance = th.full((batch, width), math.inf, device=queries.device)
-        candidates[row, position], distance[row, position] = slots, slot_distance
-        index, found, crowded = _shortlist_each(candidates, distance, k)
+        index, found, crowded = self._read_own_cells(queries, pair_row, pair_cell, k, exclusion, limit)
         tied = th.nonzero(crowded).flatten()
         if tied.numel():  # ties past the shortlist: those rows read their cells together, ties decided by k_nearest
             cells = th.nonzero(need[tied].any(0)).flatten()
@@ -443,13 +426,40 @@ class CellIndex:
     ) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
         """The K nearest of each query among the members of its own ``probed`` cells, by exact distance,
         and which rows are *crowded* (their last kept candidate ties the K-th: decided elsewhere)."""
+        pair_row = th.arange(queries.shape[0], device=queries.device).repeat_interleave(probed.shape[1])
+        return self._read_own_cells(queries, pair_row, probed.reshape(-1), k, exclusion)
+
+    def _read_own_cells(
+        self,
+        queries: th.Tensor,
+        pair_row: th.Tensor,
+        pair_cell: th.Tensor,
+        k: int,
+        exclusion: Exclusion | None,
+        limit: th.Tensor | None = None,
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        """The K nearest of each query among the members of the cells paired with it (``pair_row``
+        nondecreasing), by exact distance; with ``limit``, only the members that ``| |q - c| - |k - c| |``
+        leaves within it. Reads the used part of each cell, not its row's padding (a row is about 4 times
+        its mean count wide). Returns the lists and which rows are *crowded* (see :func:`_shortlist_each`)."""
+        assert self.centres is not None  # only searched through cells once they are fitted
         batch = queries.shape[0]
-        candidates = take(self.members, probed).reshape(batch, -1)
-        ineligible = candidates < 0
-        candidates = candidates.clamp_min(0)
+        slots, pair = self._members_of(pair_cell)
+        if limit is not None:
+            to_cell = (take(queries, pair_row) - take(self.centres, pair_cell)).norm(dim=1)
+            gap = (take(to_cell, pair) - take(self.to_centre, slots)).abs() * (1 - _BOUND_SLACK) - 1e-6
+            near = gap <= take(limit, take(pair_row, pair))
+            slots, pair = slots[near], pair[near]
+        row = take(pair_row, pair)  # nondecreasing: _members_of keeps the pairs' order
+        slot_distance = exact_distance(self.keys, slots.unsqueeze(1), take(queries, row))[:, 0]
         if exclusion is not None:
-            ineligible |= exclusion.mask_each(candidates)
-        distance = exact_distance(self.keys, candidates, queries).masked_fill_(ineligible, math.inf)
+            slot_distance.masked_fill_(exclusion.rows(row).mask_each(slots.unsqueeze(1))[:, 0], math.inf)
+        count = th.bincount(row, minlength=batch)
+        position = th.arange(row.numel(), device=row.device) - (th.cumsum(count, 0) - count)[row]
+        width = max(1, int(count.max()) if batch else 0)
+        candidates = th.full((batch, width), -1, dtype=th.long, device=queries.device)
+        distance = th.full((batch, width), math.inf, device=queries.device)
+        candidates[row, position], distance[row, position] = slots, slot_distance
         return _shortlist_each(candidates, distance, k)
 
     def recompute_reach(self) -> None:
