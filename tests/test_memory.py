@@ -288,6 +288,13 @@ def test_successor_neighbors_equal_a_search_from_the_next_step():
     assert ends.any() and (~ends).any()
     assert th.equal(fast.index, reference.index)
     assert th.allclose(fast.distance, reference.distance, atol=1e-6)
+    # both lists in one pass (what sampling reads), with writes still pending: the same as two passes
+    assert memory._pending.numel()
+    own, successors = memory.slot_and_successor_neighbors(slots, next_obs)
+    apart = memory.slot_neighbors(slots, "state")
+    for together, alone in ((own, apart), (successors, fast)):
+        assert th.equal(together.index, alone.index) and th.equal(together.valid, alone.valid)
+        assert th.equal(together.distance, alone.distance)
 
 
 def test_state_dict_round_trip_keeps_retrieval_identical():

@@ -184,12 +184,13 @@ class EpisodicReplayBuffer(MemoryReplayBuffer):
         state_neighbors = None
         if retrieval.use_past_state:
             # s^p(s_t) excludes the slot itself and later; s^p(s_{t+1}) excludes step t+1 on.
-            state_neighbors = memory.slot_neighbors(slots, "state")
-            observations = retrieval.past_state(observations, state_neighbors, episode, step)
             raw_next = th.as_tensor(raw_next_obs, dtype=th.float32, device=self.device)
             # The TD target multiplies every next-state term by (1 - done): a terminal next state
             # is not searched and gets an all-masked block.
-            next_neighbors = memory.successor_neighbors(slots, raw_next, needed=dones.squeeze(1) == 0)
+            state_neighbors, next_neighbors = memory.slot_and_successor_neighbors(
+                slots, raw_next, needed=dones.squeeze(1) == 0
+            )
+            observations = retrieval.past_state(observations, state_neighbors, episode, step)
             next_observations = retrieval.past_state(next_observations, next_neighbors, episode, step + 1)
             stats["neighbor_distance"], stats["valid_neighbors"] = self._distance_stats(state_neighbors)
         if retrieval.eta != 0:
