@@ -135,6 +135,31 @@ def test_cell_search_equals_brute_force_with_exclusions(data):
         assert found[0][b].tolist() == float64_knn(keys.numpy(), keys[slots[b]].numpy(), 3, eligible)
 
 
+def test_cells_fitted_in_two_levels_search_and_find_balls_exactly(monkeypatch):
+    """Past a number of cells the fit clusters in two levels (groups, then cells within each); a key's cell is
+    then not always its nearest centre's, and the search and the ball test must stay exact."""
+    monkeypatch.setattr("sb3_ersac.common.knn._TWO_LEVEL_CELLS", 8)
+    rng = np.random.default_rng(5)
+    n = 2000
+    keys = th.as_tensor(rng.normal(size=(30, 6))[rng.integers(0, 30, n)] * 4 + rng.normal(size=(n, 6)), dtype=th.float32)
+    episode, step = th.as_tensor(np.arange(n) // 40), th.as_tensor(np.arange(n) % 40)
+    ball = th.as_tensor(rng.uniform(0.1, 1.5, size=n), dtype=th.float32)
+    cells = CellIndex(keys, cell_size=8, min_keys=64, probe=2, ball_radius=ball)
+    cells.update(th.arange(n), n)
+    assert cells.active and cells.centres.shape[0] > 8
+    assert int(cells.count.sum()) == n and bool((cells.to_centre <= cells.radius[cells.cell_of] + 1e-6).all())
+    slots = th.as_tensor(rng.integers(0, n, size=96))
+    queries = keys[slots] + th.as_tensor(rng.normal(scale=0.2, size=(96, 6)), dtype=th.float32)
+    exclusion = Exclusion(episode, step, episode[slots], step[slots])
+    for batch in (queries, queries[:1]):
+        ex = exclusion.rows(th.arange(batch.shape[0]))
+        found, reference = cells.search(batch, 3, ex), k_nearest(keys, batch, th.arange(n), 3, ex)
+        assert th.equal(found[0], reference[0]) and th.equal(found[1], reference[1])
+    rows, inside, _ = cells.within(queries)
+    expected = th.nonzero(exact_distance(keys, th.arange(n).expand(96, n), queries) <= ball.unsqueeze(0))
+    assert sorted(zip(rows.tolist(), inside.tolist())) == sorted(map(tuple, expected.tolist()))
+
+
 @pytest.mark.parametrize("upkeep_block", [1, 16, 256])
 @pytest.mark.parametrize("n_columns", [1, 3])
 @pytest.mark.parametrize("key", ["state", "state_action"])

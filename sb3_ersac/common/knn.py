@@ -38,6 +38,14 @@ _BOUND_SLACK = 1e-5
 # Where queries need different cells, they read their union together only while that costs at most this
 # many shared candidates for each of their own (a gathered exact distance against a row of a BLAS product).
 _OWN_READ_COST = 8
+# Keys per cell, the same at any size: a query then reads about as many keys at 300k as at 100k (a cell
+# that grew with the memory made it read more: see docs/performance.md), while the pass over the centres
+# grows with their number.
+_CELL_SIZE = 24
+# Past this many cells, a fit clusters in two levels (coarse groups, then cells within each), and a key
+# joins the nearest cell of this many nearest groups.
+_TWO_LEVEL_CELLS = 1024
+_FIT_GROUPS = 3
 # Up to this many queries, a search first reads this many times its probe of cells.
 _FEW_QUERIES = 4
 _FEW_QUERIES_PROBE = 8
@@ -194,8 +202,8 @@ class CellIndex:
     """Cells over the first ``n`` rows of ``keys`` (a view of the memory's flat key table).
 
     :param keys: ``(n_slots_total, key_dim)``; its rows change in place as the memory writes
-    :param cell_size: keys per cell to aim for; ``None`` grows it with the memory, ``sqrt(n) / 8`` but at
-        least 16, which balances the distances to every centre against the keys read in the nearest cells
+    :param cell_size: keys per cell to aim for; ``None``: 24 at any size (measured on Hopper keys at 100k and
+        300k against 16, 32, 39 and a size grown with the memory)
     :param min_keys: below this many stored keys, no cells: every search reads all keys (reading all
         100 000 keys on every write measured 2.6x slower than the cells: see docs/performance.md)
     :param probe: cells read first by a search, nearest lower bound first
@@ -282,21 +290,23 @@ class CellIndex:
         return was_indexed
 
     def fit(self) -> None:
-        """Refit the centres to the stored keys (a few k-means steps on a sample) and reassign every key."""
+        """Refit the centres to the stored keys (a few k-means steps on a sample) and reassign every key.
+
+        Past ``_TWO_LEVEL_CELLS`` cells the keys are clustered in two levels: about ``sqrt(cells)`` coarse
+        groups, then each group's keys into its own cells, so a fit measures about ``n sqrt(cells)`` distances
+        instead of ``n cells`` (a key's cell need not hold its nearest centre: the bounds are measured)."""
         n, device = self.n_keys, self.keys.device
         keys = self.keys[:n]
-        cell_size = self.cell_size or max(16, int(math.sqrt(n) / 8))
+        cell_size = self.cell_size or _CELL_SIZE
         n_cells = max(1, n // cell_size)
         generator = th.Generator().manual_seed(self.seed + n)
-        sample = keys[th.randperm(n, generator=generator)[: min(n, 8 * n_cells)].to(device)]
-        centres = sample[:n_cells].clone()
-        for _ in range(5):
-            assign = _nearest_rows(sample, centres)
-            total = th.zeros_like(centres).index_add_(0, assign, sample)
-            size = th.bincount(assign, minlength=n_cells).unsqueeze(1)
-            centres = th.where(size > 0, total / size.clamp_min(1), centres)
+        if n_cells <= _TWO_LEVEL_CELLS:
+            centres = _k_means(keys, n_cells, generator)
+            cell = _nearest_rows(keys, centres)
+        else:
+            centres, cell = _two_level_cells(keys, n_cells, cell_size, generator)
+            n_cells = centres.shape[0]
         self.centres = centres
-        cell = _nearest_rows(keys, centres)
         count = th.bincount(cell, minlength=n_cells)
         width = 16 * math.ceil(1.25 * max(1, int(count.max())) / 16)  # room to grow before a widening
         position = rank_in_group(cell, count)
@@ -535,13 +545,65 @@ def rank_in_group(group: th.Tensor, count: th.Tensor) -> th.Tensor:
     return rank
 
 
-def _nearest_rows(points: th.Tensor, centres: th.Tensor) -> th.Tensor:
-    """Index of the nearest centre of each point (by the fast expansion: the cells need not be the
-    nearest centre's for the search to be exact, only the radii true, and those are measured)."""
+def _two_level_cells(
+    keys: th.Tensor, n_cells: int, cell_size: int, generator: th.Generator
+) -> tuple[th.Tensor, th.Tensor]:
+    """About ``n_cells`` centres and each key's cell, clustered in two levels: ``sqrt(n_cells)`` coarse groups,
+    then each group's keys into its own cells; a key then joins the nearest cell of its ``_FIT_GROUPS``
+    nearest groups (within its own group only, 18% of Hopper keys missed a nearer cell and the radii grew)."""
+    groups = _k_means(keys, int(math.sqrt(n_cells)), generator)
+    group = _nearest_rows(keys, groups)
+    group_centres = []
+    for members in th.argsort(group, stable=True).split(th.bincount(group, minlength=groups.shape[0]).tolist()):
+        if members.numel():
+            group_centres.append(_k_means(keys[members], max(1, round(members.numel() / cell_size)), generator))
+    centres = th.cat(group_centres)
+    first_cell = th.cumsum(th.tensor([0] + [local.shape[0] for local in group_centres[:-1]]), 0).tolist()
+    # each key against the cells of its nearest groups, one group's cells at a time (a BLAS product each)
+    held = th.nonzero(th.bincount(group, minlength=groups.shape[0])).flatten()
+    nearest_groups = _nearest_rows(keys, groups[held], _FIT_GROUPS)
+    pair_key = th.arange(keys.shape[0], device=keys.device).repeat_interleave(nearest_groups.shape[1])
+    order = th.argsort(nearest_groups.flatten(), stable=True)
+    best = th.full((keys.shape[0],), math.inf, device=keys.device)
+    cell = th.zeros(keys.shape[0], dtype=th.long, device=keys.device)
+    sizes = th.bincount(nearest_groups.flatten(), minlength=held.numel()).tolist()
+    for g, who in enumerate(pair_key[order].split(sizes)):
+        if not who.numel():
+            continue
+        local = group_centres[g]
+        points = keys[who]
+        squared = th.addmm((local * local).sum(1).unsqueeze(0), points, local.T, alpha=-2.0)
+        nearest = squared.min(1)
+        better = nearest.values < best[who]
+        best[who[better]] = nearest.values[better]
+        cell[who[better]] = nearest.indices[better] + first_cell[g]
+    return centres, cell
+
+
+def _k_means(points: th.Tensor, n_centres: int, generator: th.Generator) -> th.Tensor:
+    """``n_centres`` centres of ``points``: five k-means steps on a sample of about 8 points a centre."""
+    n = points.shape[0]
+    sample = points[th.randperm(n, generator=generator)[: min(n, 8 * n_centres)].to(points.device)]
+    centres = sample[:n_centres].clone()
+    for _ in range(5):
+        assign = _nearest_rows(sample, centres)
+        total = th.zeros_like(centres).index_add_(0, assign, sample)
+        size = th.bincount(assign, minlength=centres.shape[0]).unsqueeze(1)
+        centres = th.where(size > 0, total / size.clamp_min(1), centres)
+    return centres
+
+
+def _nearest_rows(points: th.Tensor, centres: th.Tensor, n: int = 1) -> th.Tensor:
+    """Index of the nearest centre of each point, ``(points,)``, or of its ``n`` nearest, ``(points, n)`` (by the
+    fast expansion: the cells need not be the nearest centre's for the search to be exact, only the radii
+    true, and those are measured)."""
     norms = (centres * centres).sum(1)
     block = max(1, _BLOCK_ELEMENTS // centres.shape[0])
     out = []
     for start in range(0, points.shape[0], block):
         chunk = points[start : start + block]
-        out.append(th.addmm(norms.unsqueeze(0), chunk, centres.T, alpha=-2.0).argmin(1))
-    return th.cat(out) if out else th.zeros(0, dtype=th.long, device=points.device)
+        squared = th.addmm(norms.unsqueeze(0), chunk, centres.T, alpha=-2.0)
+        out.append(squared.argmin(1) if n == 1 else th.topk(squared, min(n, centres.shape[0]), dim=1, largest=False).indices)
+    if out:
+        return th.cat(out)
+    return th.zeros((0,) if n == 1 else (0, min(n, centres.shape[0])), dtype=th.long, device=points.device)
