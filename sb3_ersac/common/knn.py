@@ -15,7 +15,8 @@ Plain torch. Two pieces:
   hold a nearer key (where it cannot prove it, it reads every cell that might). The same bounds find
   the keys a given key is within a per-slot radius of (which neighbour lists a new slot enters).
   Writes move one slot between cells; the centres are refitted when the keys they were fitted on
-  have been replaced or outgrown, so the cost of a search stays about constant as the memory grows.
+  have been replaced or outgrown, so the cells stay about ``cell_size`` keys each and a search reads
+  about as many keys as the memory grows (every search still measures every centre).
 """
 
 from __future__ import annotations
@@ -553,14 +554,15 @@ def _two_level_cells(
     nearest groups (within its own group only, 18% of Hopper keys missed a nearer cell and the radii grew)."""
     groups = _k_means(keys, int(math.sqrt(n_cells)), generator)
     group = _nearest_rows(keys, groups)
-    group_centres = []
-    for members in th.argsort(group, stable=True).split(th.bincount(group, minlength=groups.shape[0]).tolist()):
+    group_size = th.bincount(group, minlength=groups.shape[0])
+    group_centres, first_cell = [], [0]
+    for members in th.argsort(group, stable=True).split(group_size.tolist()):
         if members.numel():
             group_centres.append(_k_means(keys[members], max(1, round(members.numel() / cell_size)), generator))
+            first_cell.append(first_cell[-1] + group_centres[-1].shape[0])
     centres = th.cat(group_centres)
-    first_cell = th.cumsum(th.tensor([0] + [local.shape[0] for local in group_centres[:-1]]), 0).tolist()
     # each key against the cells of its nearest groups, one group's cells at a time (a BLAS product each)
-    held = th.nonzero(th.bincount(group, minlength=groups.shape[0])).flatten()
+    held = th.nonzero(group_size).flatten()
     nearest_groups = _nearest_rows(keys, groups[held], _FIT_GROUPS)
     pair_key = th.arange(keys.shape[0], device=keys.device).repeat_interleave(nearest_groups.shape[1])
     order = th.argsort(nearest_groups.flatten(), stable=True)

@@ -323,33 +323,39 @@ class EpisodicMemory:
         not stored and is searched, for the rows where ``needed`` (default: all) is True; the
         others come back invalid.
         """
-        return self._successors(slots, next_observations, needed, with_slots=False)[1]
+        successor = self._successor_slots(slots)
+        return self._complete_successors(slots, successor, self.slot_neighbors(successor, "state"), next_observations, needed)
 
     def slot_and_successor_neighbors(
         self, slots: th.Tensor, next_observations: th.Tensor, needed: th.Tensor | None = None
     ) -> tuple[Neighbors, Neighbors]:
         """``slot_neighbors(slots, "state")`` and :meth:`successor_neighbors`, the same lists, read and brought
         up to date in one pass for both (a sample needs both: half the small operations of two passes)."""
-        own, successors = self._successors(slots, next_observations, needed, with_slots=True)
-        assert own is not None
-        return own, successors
+        successor = self._successor_slots(slots)
+        both = self.slot_neighbors(th.cat([slots, successor]), "state")
+        n = slots.numel()
+        own = Neighbors(both.index[:n], both.distance[:n], both.valid[:n])
+        successors = Neighbors(both.index[n:], both.distance[n:], both.valid[n:])
+        return own, self._complete_successors(slots, successor, successors, next_observations, needed)
 
-    def _successors(
-        self, slots: th.Tensor, next_observations: th.Tensor, needed: th.Tensor | None, with_slots: bool
-    ) -> tuple[Neighbors | None, Neighbors]:
+    def _successor_slots(self, slots: th.Tensor) -> th.Tensor:
+        """The slot one row later in the same column, around the ring."""
         n_cols = self.n_columns
-        successor = ((slots // n_cols + 1) % self.capacity) * n_cols + slots % n_cols
+        return ((slots // n_cols + 1) % self.capacity) * n_cols + slots % n_cols
+
+    def _complete_successors(
+        self,
+        slots: th.Tensor,
+        successor: th.Tensor,
+        neighbors: Neighbors,
+        next_observations: th.Tensor,
+        needed: th.Tensor | None,
+    ) -> Neighbors:
+        """The successors' lists ``neighbors`` made the next states' (in place): invalid where the successor slot
+        does not hold the next state, and there searched where ``needed``."""
         episode, step = self.slot_meta(slots)
         successor_episode, successor_step = self.slot_meta(successor)
         stored = (successor_episode == episode) & (successor_step == step + 1)
-        own = None
-        if with_slots:
-            both = self.slot_neighbors(th.cat([slots, successor]), "state")
-            n = slots.numel()
-            own = Neighbors(both.index[:n], both.distance[:n], both.valid[:n])
-            neighbors = Neighbors(both.index[n:], both.distance[n:], both.valid[n:])
-        else:
-            neighbors = self.slot_neighbors(successor, "state")
         neighbors.valid &= stored.unsqueeze(1)
         neighbors.distance.masked_fill_(~neighbors.valid, math.inf)
         search = ~stored if needed is None else ~stored & needed
@@ -361,7 +367,7 @@ class EpisodicMemory:
             neighbors.index[missing] = searched.index
             neighbors.distance[missing] = searched.distance
             neighbors.valid[missing] = searched.valid
-        return own, neighbors
+        return neighbors
 
     def _merge_pending(
         self,
