@@ -135,6 +135,38 @@ def test_cell_search_equals_brute_force_with_exclusions(data):
         assert found[0][b].tolist() == float64_knn(keys.numpy(), keys[slots[b]].numpy(), 3, eligible)
 
 
+@pytest.mark.parametrize("data", ["walk", "plane", "clustered", "ties"])
+def test_a_cells_members_searched_together_equal_brute_force(data, monkeypatch):
+    """The bulk build searches each cell's members with cells chosen by one centre-to-centre row: the same
+    neighbours and distances, bit for bit, as a brute force (far from the origin, clustered, ties, exclusions)."""
+    rng = np.random.default_rng(11)
+    n = 3000
+    if data == "walk":
+        keys = walk(rng, n, 10, 100.0, 0.02)
+    elif data == "plane":  # in 2-d, a query at its cell's edge often has neighbours the centre's row would miss
+        keys = rng.uniform(size=(n, 2))
+    elif data == "clustered":
+        keys = rng.normal(size=(15, 10))[rng.integers(0, 15, n)] * 10 + rng.normal(scale=0.05, size=(n, 10))
+    else:
+        keys = rng.integers(0, 3, size=(n, 10)).astype(float)
+    keys = th.as_tensor(keys, dtype=th.float32)
+    episode, step = th.as_tensor(np.arange(n) // 60), th.as_tensor(np.arange(n) % 60)
+    cells = CellIndex(keys, cell_size=16, min_keys=64, probe=2)
+    cells.update(th.arange(n), n)
+    bounded = []
+    lower_bounds = CellIndex._lower_bounds
+    monkeypatch.setattr(CellIndex, "_lower_bounds", lambda self, *args: bounded.append(1) or lower_bounds(self, *args))
+    for cell in range(cells.members.shape[0]):
+        slots = cells.cell_members(cell)
+        if not slots.numel():
+            continue
+        exclusion = Exclusion(episode, step, episode[slots], step[slots])
+        found = cells.search_cell(cell, 5, exclusion)
+        reference = k_nearest(keys, keys[slots], th.arange(n), 5, exclusion)
+        assert th.equal(found[0], reference[0]) and th.equal(found[1], reference[1])
+    assert bounded, "some cells' first cells should not settle them: the query-by-query bounds must be exercised"
+
+
 def test_cells_fitted_in_two_levels_search_and_find_balls_exactly(monkeypatch):
     """Past a number of cells the fit clusters in two levels (groups, then cells within each); a key's cell is
     then not always its nearest centre's, and the search and the ball test must stay exact."""

@@ -16,7 +16,8 @@ Plain torch. Two pieces:
   the keys a given key is within a per-slot radius of (which neighbour lists a new slot enters).
   Writes move one slot between cells; the centres are refitted when the keys they were fitted on
   have been replaced or outgrown, so the cells stay about ``cell_size`` keys each and a search reads
-  about as many keys as the memory grows (every search still measures every centre).
+  about as many keys as the memory grows (every search still measures every centre; the bulk build,
+  :meth:`CellIndex.search_cell`, measures one row of centres a cell).
 """
 
 from __future__ import annotations
@@ -334,12 +335,16 @@ class CellIndex:
         self.members = wider
 
     # ---------------------------------------------------------------- queries
-    def _lower_bounds(self, queries: th.Tensor) -> th.Tensor:
-        """``(B, cells)``: no member of a cell is nearer to the query than this (``inf`` for empty cells)."""
+    def _lower_bounds(self, queries: th.Tensor, cells: th.Tensor | None = None) -> th.Tensor:
+        """``(B, cells)``: no member of a cell (of every cell, or of ``cells``) is nearer to the query than this
+        (``inf`` for empty cells)."""
         assert self.centres is not None  # only searched through cells once they are fitted
-        gap = th.cdist(queries, self.centres, compute_mode="donot_use_mm_for_euclid_dist") - self.radius
-        lower = gap * (1 - _BOUND_SLACK) - _BOUND_SLACK * self.radius - 1e-6
-        return lower.masked_fill(self.count == 0, math.inf)
+        centres, radius, count = self.centres, self.radius, self.count
+        if cells is not None:
+            centres, radius, count = centres[cells], radius[cells], count[cells]
+        gap = th.cdist(queries, centres, compute_mode="donot_use_mm_for_euclid_dist") - radius
+        lower = gap * (1 - _BOUND_SLACK) - _BOUND_SLACK * radius - 1e-6
+        return lower.masked_fill(count == 0, math.inf)
 
     def _indexed_slots(self) -> th.Tensor:
         return th.nonzero(self.indexed[: self.n_keys]).flatten()
@@ -384,6 +389,40 @@ class CellIndex:
             limit = distance[rows, k - 1]
             row_exclusion = None if exclusion is None else exclusion.rows(rows)
             index[rows], distance[rows] = self._search_needed(queries[rows], limit, lower[rows], k, row_exclusion)
+        return index, distance
+
+    def cell_members(self, cell: int) -> th.Tensor:
+        """The slots held by ``cell``, in the order :meth:`search_cell` answers for them."""
+        slots = self.members[cell, : int(self.count[cell])]
+        return slots[slots >= 0]
+
+    def search_cell(self, cell: int, k: int, exclusion: Exclusion | None = None) -> tuple[th.Tensor, th.Tensor]:
+        """:meth:`search` with the keys of :meth:`cell_members` as the queries (the bulk build, cell by cell).
+
+        The cells to read are chosen from one row of centre-to-centre distances: no member of ``c'`` is nearer
+        to any query than ``|c - c'| - r - R_c'`` (``r``: the queries' largest distance to their centre ``c``),
+        so only the cells that this leaves within the queries' largest K-th are measured query by query,
+        instead of every centre for every query."""
+        assert self.centres is not None  # only searched through cells once they are fitted
+        queries = self.keys[self.cell_members(cell)]
+        spread = (queries - self.centres[cell]).norm(dim=1).max()
+        gap = th.cdist(self.centres[cell : cell + 1], self.centres, compute_mode="donot_use_mm_for_euclid_dist")[0]
+        extent = self.radius + spread
+        lower = (gap - extent) * (1 - _BOUND_SLACK) - _BOUND_SLACK * extent - 1e-6
+        lower.masked_fill_(self.count == 0, math.inf)
+        probed = th.topk(lower, min(self.probe, lower.numel()), largest=False).indices
+        index, distance = k_nearest(self.keys, queries, self._members_of(probed)[0], k, exclusion)
+        maybe = lower <= distance[:, k - 1].max()
+        maybe[probed] = False
+        extra = th.nonzero(maybe).flatten()
+        if extra.numel():
+            query_lower = self._lower_bounds(queries, extra)
+            need = query_lower <= distance[:, k - 1 : k]
+            rows = th.nonzero(need.any(1)).flatten()
+            if rows.numel():
+                cells = th.cat([probed, extra[need[rows].any(0)]])
+                row_exclusion = None if exclusion is None else exclusion.rows(rows)
+                index[rows], distance[rows] = k_nearest(self.keys, queries[rows], self._members_of(cells)[0], k, row_exclusion)
         return index, distance
 
     def _search_needed(

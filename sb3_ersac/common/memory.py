@@ -543,13 +543,15 @@ class EpisodicMemory:
             self.cache_bound[key].fill_(math.inf)
             self.cache_bound_slot[key].fill_(-1)
             if index.active:
-                groups = [index.members[cell][: int(index.count[cell])] for cell in range(index.members.shape[0])]
+                length = self.n_neighbors + _CACHE_SLACK
+                for cell in range(index.members.shape[0]):
+                    slots = index.cell_members(cell)
+                    if slots.numel():
+                        episode, step = self.slot_meta(slots)
+                        exclusion = Exclusion(self.episode.view(-1), self.step.view(-1), episode, step)
+                        self._set_lists(key, slots, *index.search_cell(cell, length + 1, exclusion))
             else:
-                groups = list(th.arange(self.n_slots, device=self.device).split(512))
-            for slots in groups:
-                slots = slots[slots >= 0]
-                if slots.numel():
-                    self._search_lists(key, slots, *self.slot_meta(slots))
+                self._search_lists_of(key, th.arange(self.n_slots, device=self.device))
             if self.n_slots < index.min_keys:
                 index.clear()
             else:
