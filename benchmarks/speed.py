@@ -77,10 +77,16 @@ def prefill(model, data: dict[str, np.ndarray]) -> float:
     return time.perf_counter() - start
 
 
-def time_parts(models: dict, batch_size: int, repeats: int = 100, rounds: int = 3) -> dict[str, float]:
+def time_parts(
+    models: dict, batch_size: int, fresh: dict[str, np.ndarray], repeats: int = 100, rounds: int = 3
+) -> dict[str, float]:
     """Milliseconds per call of what one env step costs each model, after the timed run: acting on one
     observation, storing one transition, acting then storing that state, sampling a batch, and one gradient
     step on a batch sampled beforehand.
+
+    Acting and storing use ``fresh`` transitions (of the same env, not stored before), each stored once and in
+    order, as training stores them: rewriting stored rows would pile up copies of the same keys, whose ties
+    at the K-th send every search through the slow tie path (it tripled the store figure).
     Models alternate within each round; the figure is the median over rounds."""
     times: dict[str, list[float]] = {}
 
@@ -90,26 +96,28 @@ def time_parts(models: dict, batch_size: int, repeats: int = 100, rounds: int = 
             call(i)
         times.setdefault(name, []).append((time.perf_counter() - start) / n * 1e3)
 
+    cursor = dict.fromkeys(models, 0)  # the next fresh row each model stores: both store the same sequence
     for _ in range(rounds):
         for name, model in models.items():
             buffer = model.replay_buffer
-            rows = np.random.default_rng(0).integers(0, buffer.size(), size=repeats)
 
-            def store(i: int, buffer=buffer, rows=rows) -> None:
-                row = rows[i % repeats]
-                infos = [{"TimeLimit.truncated": bool(buffer.timeouts[row, 0])}]
+            def store(i: int, name=name, buffer=buffer) -> None:
+                row = cursor[name] % len(fresh["obs"])
+                cursor[name] += 1
+                infos = [{"TimeLimit.truncated": bool(fresh["truncated"][row][0])}]
                 buffer.add(
-                    buffer.observations[row], buffer.next_observations[row], buffer.actions[row],
-                    buffer.rewards[row], buffer.dones[row], infos,
+                    fresh["obs"][row], fresh["next_obs"][row], fresh["action"][row],
+                    fresh["reward"][row], fresh["done"][row], infos,
                 )  # fmt: skip
 
-            observations = buffer.observations[rows]
-
-            def act_then_store(i: int, model=model, buffer=buffer, rows=rows, store=store) -> None:
-                model.predict(buffer.observations[rows[i % repeats]])
+            def act_then_store(i: int, name=name, model=model, store=store) -> None:
+                model.predict(fresh["obs"][cursor[name] % len(fresh["obs"])])
                 store(i)
 
-            timed(f"{name}_act_ms", lambda i, model=model, observations=observations: model.predict(observations[i]))
+            def act(i: int, name=name, model=model) -> None:  # states the model has not stored yet
+                model.predict(fresh["obs"][(cursor[name] + i) % len(fresh["obs"])])
+
+            timed(f"{name}_act_ms", act)
             # the memory takes writes in a block at a time: time several blocks, so the figure is the mean cost
             memory = getattr(buffer, "memory", None)
             writes = max(repeats, 4 * getattr(memory, "upkeep_block", 1))
@@ -161,7 +169,9 @@ def train_benchmark(args: argparse.Namespace) -> dict:
             model.learn(args.chunk, reset_num_timesteps=False)
             seconds[name] += time.perf_counter() - start
     steps = max(1, args.steps // args.chunk) * args.chunk
-    parts = time_parts(models, args.batch_size, repeats=args.part_repeats)
+    # transitions for pricing the parts, from a seed the fill did not use: new keys, stored once each
+    fresh = random_transitions(args.env, 3 * 2 * max(args.part_repeats, 512), args.seed + 1)
+    parts = time_parts(models, args.batch_size, fresh, repeats=args.part_repeats)
     memory = models[expanded].replay_buffer.memory
     tensors = [t for t in vars(memory).values() if isinstance(t, th.Tensor)]
     tensors += [t for d in vars(memory).values() if isinstance(d, dict) for t in d.values() if isinstance(t, th.Tensor)]
