@@ -77,6 +77,12 @@ def prefill(model, data: dict[str, np.ndarray]) -> float:
     return time.perf_counter() - start
 
 
+def part_writes(model, repeats: int) -> int:
+    """Writes per timing of a store part: the memory takes writes in a block at a time, so several blocks are
+    timed and the figure is the mean cost."""
+    return max(repeats, 4 * getattr(getattr(model.replay_buffer, "memory", None), "upkeep_block", 1))
+
+
 def time_parts(
     models: dict, batch_size: int, fresh: dict[str, np.ndarray], repeats: int = 100, rounds: int = 3
 ) -> dict[str, float]:
@@ -118,9 +124,7 @@ def time_parts(
                 model.predict(fresh["obs"][(cursor[name] + i) % len(fresh["obs"])])
 
             timed(f"{name}_act_ms", act)
-            # the memory takes writes in a block at a time: time several blocks, so the figure is the mean cost
-            memory = getattr(buffer, "memory", None)
-            writes = max(repeats, 4 * getattr(memory, "upkeep_block", 1))
+            writes = part_writes(model, repeats)
             timed(f"{name}_store_ms", store, writes)
             # as in training: the write stores the state just acted on (ERSAC keeps that search as its list)
             timed(f"{name}_act_store_ms", act_then_store, writes)
@@ -169,9 +173,11 @@ def train_benchmark(args: argparse.Namespace) -> dict:
             model.learn(args.chunk, reset_num_timesteps=False)
             seconds[name] += time.perf_counter() - start
     steps = max(1, args.steps // args.chunk) * args.chunk
-    # transitions for pricing the parts, from a seed the fill did not use: new keys, stored once each
-    fresh = random_transitions(args.env, 3 * 2 * max(args.part_repeats, 512), args.seed + 1)
-    parts = time_parts(models, args.batch_size, fresh, repeats=args.part_repeats)
+    # transitions for pricing the parts, from a seed the fill did not use: new keys, each stored once (two store
+    # timings a round, three rounds)
+    n_fresh = 3 * 2 * max(part_writes(model, args.part_repeats) for model in models.values())
+    fresh = random_transitions(args.env, n_fresh, args.seed + 1)
+    parts = time_parts(models, args.batch_size, fresh, repeats=args.part_repeats, rounds=3)
     memory = models[expanded].replay_buffer.memory
     tensors = [t for t in vars(memory).values() if isinstance(t, th.Tensor)]
     tensors += [t for d in vars(memory).values() if isinstance(d, dict) for t in d.values() if isinstance(t, th.Tensor)]

@@ -342,9 +342,7 @@ class CellIndex:
         centres, radius, count = self.centres, self.radius, self.count
         if cells is not None:
             centres, radius, count = centres[cells], radius[cells], count[cells]
-        gap = th.cdist(queries, centres, compute_mode="donot_use_mm_for_euclid_dist") - radius
-        lower = gap * (1 - _BOUND_SLACK) - _BOUND_SLACK * radius - 1e-6
-        return lower.masked_fill(count == 0, math.inf)
+        return _lower_bound(th.cdist(queries, centres, compute_mode="donot_use_mm_for_euclid_dist"), radius, count)
 
     def _indexed_slots(self) -> th.Tensor:
         return th.nonzero(self.indexed[: self.n_keys]).flatten()
@@ -407,9 +405,7 @@ class CellIndex:
         queries = self.keys[self.cell_members(cell)]
         spread = (queries - self.centres[cell]).norm(dim=1).max()
         gap = th.cdist(self.centres[cell : cell + 1], self.centres, compute_mode="donot_use_mm_for_euclid_dist")[0]
-        extent = self.radius + spread
-        lower = (gap - extent) * (1 - _BOUND_SLACK) - _BOUND_SLACK * extent - 1e-6
-        lower.masked_fill_(self.count == 0, math.inf)
+        lower = _lower_bound(gap, self.radius + spread, self.count)
         probed = th.topk(lower, min(self.probe, lower.numel()), largest=False).indices
         index, distance = k_nearest(self.keys, queries, self._members_of(probed)[0], k, exclusion)
         maybe = lower <= distance[:, k - 1].max()
@@ -557,6 +553,13 @@ class CellIndex:
         distance = exact_distance(self.keys, slots.unsqueeze(1), queries[rows])[:, 0]
         inside = distance <= radius[slots]
         return rows[inside], slots[inside], distance[inside]
+
+
+def _lower_bound(to_centre: th.Tensor, extent: th.Tensor, count: th.Tensor) -> th.Tensor:
+    """``|q - c| - extent``, lowered by a slack above float32 rounding: no key within ``extent`` of a centre ``c``
+    is nearer to ``q`` than this (``inf`` for empty cells: ``count == 0``)."""
+    lower = (to_centre - extent) * (1 - _BOUND_SLACK) - _BOUND_SLACK * extent - 1e-6
+    return lower.masked_fill(count == 0, math.inf)
 
 
 def _shortlist_each(candidates: th.Tensor, distance: th.Tensor, k: int) -> tuple[th.Tensor, th.Tensor, th.Tensor]:

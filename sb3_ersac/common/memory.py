@@ -257,7 +257,7 @@ class EpisodicMemory:
         """
         exclusion = None
         if exclude_episode is not None and exclude_from_step is not None:
-            exclusion = Exclusion(self.episode.view(-1), self.step.view(-1), exclude_episode, exclude_from_step)
+            exclusion = self._exclusion(exclude_episode, exclude_from_step)
         if key in self.indexes:
             index, distance = self.indexes[key].search(queries, k, exclusion)
             if self._pending.numel():
@@ -267,6 +267,10 @@ class EpisodicMemory:
             index, distance = k_nearest(self._key_table(key), queries, every, k, exclusion)
         valid = index >= 0
         return Neighbors(index=index.clamp_min(0), distance=distance, valid=valid)
+
+    def _exclusion(self, episode: th.Tensor, from_step: th.Tensor) -> Exclusion:
+        """Query ``b`` may not choose a slot of episode ``episode[b]`` at step ``>= from_step[b]``."""
+        return Exclusion(self.episode.view(-1), self.step.view(-1), episode, from_step)
 
     def nearest_to_new_states(self, queries: th.Tensor, k: int) -> Neighbors:
         """:meth:`nearest` on the state key, without exclusions, for states that the next write may store
@@ -547,8 +551,7 @@ class EpisodicMemory:
                 for cell in range(index.members.shape[0]):
                     slots = index.cell_members(cell)
                     if slots.numel():
-                        episode, step = self.slot_meta(slots)
-                        exclusion = Exclusion(self.episode.view(-1), self.step.view(-1), episode, step)
+                        exclusion = self._exclusion(*self.slot_meta(slots))
                         self._set_lists(key, slots, *index.search_cell(cell, length + 1, exclusion))
             else:
                 self._search_lists_of(key, th.arange(self.n_slots, device=self.device))
