@@ -18,14 +18,16 @@ CRITIC_BIAS_HEADER = ["bias/mean", "bias/redq_normalized", "bias/redq_normalized
 CRITIC_BIAS_HEADER += ["bias/reward_factor"]
 
 
-def write_run(root, variant, algo, env, seed, results, eta=None, bias=None, finished=True, critic_bias=None):
+def write_run(
+    root, variant, algo, env, seed, results, eta=None, bias=None, finished=True, critic_bias=None, timesteps=TIMESTEPS
+):
     """One run dir; ``bias``: values of bias/mean at TIMESTEPS (rows in between have empty bias cells), as the
     callback logged them before 2026-12-16; None for a progress.csv without bias columns. ``critic_bias``: rows
     ``(mean, redq, redq_std, task_units, factor)`` per measurement as the callback logs them now."""
     run_dir = root / "runs" / variant / env / f"seed{seed}"
     eval_dir = run_dir / algo / f"{env}_1"
     eval_dir.mkdir(parents=True)
-    np.savez(eval_dir / "evaluations.npz", timesteps=TIMESTEPS[: len(results)], results=results)
+    np.savez(eval_dir / "evaluations.npz", timesteps=timesteps[: len(results)], results=results)
     with open(run_dir / "progress.csv", "w", newline="") as file:
         writer = csv.writer(file)
         if critic_bias is not None:
@@ -77,6 +79,11 @@ def read_csv(path):
         return list(csv.DictReader(file))
 
 
+def final_of(results, timesteps=TIMESTEPS, n_timesteps=2000):
+    """Final performance by hand: the mean evaluation reward over the evaluations after 90% of training."""
+    return results.mean(axis=1)[timesteps[: len(results)] > 0.9 * n_timesteps].mean()
+
+
 def best(rewards):
     return rewards.mean(axis=1).max()
 
@@ -108,6 +115,17 @@ def test_every_expected_file_is_written(study):
     assert all(path.stat().st_size > 0 for path in written)
 
 
+def test_final_performance_covers_the_same_steps_whatever_the_evaluation_frequency(tmp_path):
+    """Two runs of 2000 steps, one evaluated every 100 steps and one every 500, rewards rising with the step: both
+    finals average the evaluations after step 1800 (the last 10% of training), not their last 10 evaluations."""
+    often, rarely = np.arange(100, 2001, 100), TIMESTEPS
+    write_run(tmp_path, "ersac", "ersac", "Pendulum-v1", 0, np.repeat(often[:, None], 2, 1).astype(float), timesteps=often)
+    write_run(tmp_path, "sac", "sac", "Pendulum-v1", 0, np.repeat(rarely[:, None], 2, 1).astype(float), timesteps=rarely)
+    finals = {run.variant: run.final for run in report.load_study(tmp_path)}
+    assert finals == {"ersac": pytest.approx((1900 + 2000) / 2), "sac": pytest.approx(2000.0)}
+    assert finals["ersac"] != often[-10:].mean()  # the count rule would reach back to step 1100
+
+
 def test_load_study_ignores_the_run_without_run_json(study):
     root, _, _, results = study
     runs = report.load_study(root)
@@ -135,7 +153,7 @@ def test_table_numbers_equal_numpy_on_the_npz_files(study):
         )
         assert f"{scores.mean():.1f} ± {scores.std(ddof=1):.1f} ({len(seeds)} seeds, 2k steps)" in table
         # final performance: the mean over the last 10 evaluations of each run, then over seeds
-        finals = np.array([results[row["env"], row["variant"], seed].mean(axis=1)[-10:].mean() for seed in seeds])
+        finals = np.array([final_of(results[row["env"], row["variant"], seed]) for seed in seeds])
         np.testing.assert_allclose([float(row["final_mean"]), float(row["final_std"])], [finals.mean(), finals.std(ddof=1)])
         assert f"{finals.mean():.1f} ± {finals.std(ddof=1):.1f} ({len(seeds)} seeds, 2k steps)" in final
     assert table.splitlines()[0] == "| Task | ersac | sac-rscale |"
@@ -277,7 +295,7 @@ def paper_study(tmp_path_factory):
                 critic_bias = rng.normal(0.0, 1.0, size=(4, 5))
                 critic_bias[:, 4] = 1.5  # the reward factor
                 write_run(root, variant, variant.split("-")[0], env, seed, results, critic_bias=critic_bias)
-                finals[env, variant, seed] = results.mean(axis=1)[-10:].mean()
+                finals[env, variant, seed] = final_of(results)
                 biases[env, variant, seed] = critic_bias
     out = root / "results"
     report.write_report(root, out, bootstrap_samples=300)

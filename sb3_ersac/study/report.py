@@ -2,10 +2,11 @@
 
 The runner writes ``<study>/runs/<variant>/<env>/seed<k>/`` with ``progress.csv`` (SB3's CSV log), rl-zoo3's
 ``<algo>/<env>_1/evaluations.npz`` and, last, ``run.json``: a run counts only once ``run.json`` exists.
-The headline of a run is its final performance, the mean evaluation reward over its last 10 evaluations (DESIGN.md
-section 8); beside it the mean over the whole curve and, labelled as the paper's metric, the best mean evaluation
-reward (its ``score``), all read from rl-zoo3's ``evaluations.npz`` (:func:`find_runs`). The aggregates over tasks
-and the per-task tests are rliable's and scipy's (:mod:`sb3_ersac.study.stats`). Every PNG gets a CSV beside it
+The headline of a run is its final performance, the mean evaluation reward over the last 10% of its training
+(DESIGN.md section 8: the last 10 evaluations where a run evaluates every 1% of its budget); beside it the mean over
+the whole curve and, labelled as the paper's metric, the best mean evaluation reward (its ``score``), all read from
+rl-zoo3's ``evaluations.npz`` (:func:`find_runs`). The aggregates over tasks and the per-task tests are rliable's
+and scipy's (:mod:`sb3_ersac.study.stats`). Every PNG gets a CSV beside it
 holding exactly the numbers plotted, so a figure can be checked or redrawn without the runs.
 """
 
@@ -31,8 +32,9 @@ if TYPE_CHECKING:  # rliable is imported only when the statistics are written
 
 # Table 1's columns, in this order; the other variants (ablations) only appear in their own figures.
 MAIN_VARIANTS = ("ersac", "sac", "sac-rscale", "td3", "ddpg", "emac", "ertd3", "tqc", "ertqc", "crossq", "ercrossq")
-# Final performance is the mean over this many last evaluations (DESIGN.md section 8).
-FINAL_EVALUATIONS = 10
+# Final performance is the mean over the evaluations in this last fraction of training (DESIGN.md section 8: the
+# last 10 evaluations of a 100k-step run evaluated every 1000 steps).
+FINAL_FRACTION = 0.1
 
 
 @dataclass
@@ -116,8 +118,18 @@ class StudyRun:
 
     @property
     def final(self) -> float:
-        """Final performance (DESIGN.md section 8): the mean evaluation reward over the last 10 evaluations."""
-        return float(self.evaluations.mean_curve[-FINAL_EVALUATIONS:].mean())
+        """Final performance (DESIGN.md section 8): the mean evaluation reward over the evaluations after
+        ``(1 - FINAL_FRACTION) * n_timesteps``, the last 10% of training.
+
+        A window of steps, not a count of evaluations, so that runs evaluated at different frequencies are
+        compared on the same steps (on InvertedPendulum the committed SAC runs evaluate every 1000 steps,
+        ERSAC's every 100: the last 10 evaluations would be the last half of SAC's training and the last
+        twentieth of ERSAC's). Every 1000 steps of 100 000, the window holds the last 10 evaluations."""
+        timesteps = self.evaluations.timesteps
+        in_window = timesteps > (1 - FINAL_FRACTION) * self.n_timesteps
+        if not in_window.any():  # a run evaluated more sparsely than the window: its last evaluation
+            in_window = timesteps == timesteps.max()
+        return float(self.evaluations.mean_curve[in_window].mean())
 
     @property
     def curve_mean(self) -> float:
@@ -729,7 +741,8 @@ def _write_summary(
         named = ", ".join(f"{run.variant} {run.env} seed {run.seed}" for run in left_out)
         lines += [f"Left out of the tables and figures, as not every variant of their task has their seed: {named}.", ""]
     spread = "mean ± sample std over seeds, ddof=1"
-    lines += [f"## Final performance: mean evaluation reward over the last {FINAL_EVALUATIONS} evaluations ({spread})", ""]
+    window = f"the last {FINAL_FRACTION:.0%} of training, the last 10 evaluations of a 100k-step run"
+    lines += [f"## Final performance: mean evaluation reward over {window} ({spread})", ""]
     lines += [(out_dir / "table_final.md").read_text(), ""]
     if statistics:
         lines += [statistics, ""]

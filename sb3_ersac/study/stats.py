@@ -2,9 +2,9 @@
 and, per task, the difference of two variants with Welch's t-test.
 
 Every number here is of final performance (:attr:`~sb3_ersac.study.report.StudyRun.final`, the mean over the
-last 10 evaluations). rliable wants one ``(n_runs, n_tasks)`` matrix per variant, so the aggregates are taken
-over a *pool*: the tasks that every pooled variant has run, and the seeds that every one of them has on every
-such task. Scores are min-max normalised per task over the pool's runs (worst run 0, best 1): the tasks'
+evaluations in the last 10% of training). rliable wants one ``(n_runs, n_tasks)`` matrix per variant, so the
+aggregates are taken over a *pool*: the tasks that every pooled variant has run, and the seeds that every one of
+them has on every such task. Scores are min-max normalised per task over the pool's runs (worst run 0, best 1): the tasks'
 rewards have unrelated scales, and no reference score (random, expert) is defined for all six.
 """
 
