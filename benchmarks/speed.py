@@ -4,13 +4,15 @@
     python benchmarks/speed.py --base crossq --steps 60 --chunk 30 --part-repeats 5   # ER-CrossQ vs CrossQ (also td3, tqc)
     python benchmarks/speed.py --fill 1000000 --buffer-size 1000000   # glibc's mmap threshold pinned (--mmap-threshold)
     python benchmarks/speed.py --device cuda
+    python benchmarks/speed.py --fill 95000 --fill-from run/Hopper-v5.zip   # a real run's memory, not random actions
     python benchmarks/speed.py --retrieval-only --sizes 10000 100000 1000000   # the memory alone, per size
 
 Both agents get the same settings (paper Table 2: batch 256, 256-256 networks, lr 1e-3,
 ent_coef auto_0.1; CrossQ: its own 2048-2048 critics and policy delay 3) and the same pre-filled
-buffer (random-action transitions of the task), so
-the memory is as full as late in training. Then they train in alternating chunks of env steps,
-so that machine drift hits both alike; the figure is env steps per second over all chunks.
+buffer (random-action transitions of the task, or with ``--fill-from`` the transitions in the memory of a
+saved ERSAC model: a real training run's states), so the memory is as full as late in training. Then they
+train in alternating chunks of env steps, so that machine drift hits both alike; the figure is env steps per
+second over all chunks.
 After the timed chunks it prices the parts of one env step for each agent (acting, storing the
 transition, acting then storing that state as training does, sampling a batch, one gradient step on a
 batch sampled beforehand), alternating the agents.
@@ -62,6 +64,32 @@ def random_transitions(env_id: str, n: int, seed: int) -> dict[str, np.ndarray]:
             out[key].append(np.array(value))
         obs = next_obs
     return {key: np.stack(value) for key, value in out.items()}
+
+
+def saved_transitions(path: str, env_id: str) -> dict[str, np.ndarray]:
+    """The transitions in the memory of a saved ERSAC model (``model.zip``), oldest first, as SB3's buffer stores
+    them: a real training run's states, for pricing the parts on the memory that training builds.
+
+    The memory keeps no terminal next state: an episode's last transition has its own state there. Its episode
+    ends count as terminations (none as time-limit truncations)."""
+    memory = sb3_ersac.ERSAC.load(path, device="cpu").retrieval.memory
+    obs_dim = int(np.prod(gym.make(env_id).observation_space.shape))
+    if memory.obs_dim != obs_dim:
+        raise ValueError(f"{path} holds {memory.obs_dim}-d states, {env_id} has {obs_dim}: pass the model's --env.")
+    if memory.n_columns != 1:
+        raise ValueError(f"{path} was trained with {memory.n_columns} envs; --fill-from reads a memory of one env.")
+    rows = memory.n_rows_written
+    episode, step = memory.episode[:rows, 0].numpy(), memory.step[:rows, 0].numpy()
+    order = np.lexsort((step, episode))  # episodes are numbered as they start: oldest first, around the ring
+    obs = memory.observations[:rows, 0].numpy()[order]
+    episode = episode[order]
+    last = np.append(episode[1:] != episode[:-1], True)
+    next_obs = np.where(last[:, None], obs, np.roll(obs, -1, axis=0))
+    columns = dict(
+        obs=obs, next_obs=next_obs, action=memory.actions[:rows, 0].numpy()[order],
+        reward=memory.rewards[:rows, 0].numpy()[order], done=last, truncated=np.zeros_like(last),
+    )  # fmt: skip
+    return {key: value[:, None] for key, value in columns.items()}  # (n, n_envs=1, ...), as random_transitions
 
 
 def prefill(model, data: dict[str, np.ndarray]) -> float:
@@ -140,7 +168,11 @@ def time_parts(
 
 
 def train_benchmark(args: argparse.Namespace) -> dict:
-    data = random_transitions(args.env, args.fill, args.seed) if args.fill else None
+    saved = saved_transitions(args.fill_from, args.env) if args.fill_from else None
+    if saved is not None:
+        data = {key: value[: args.fill] for key, value in saved.items()}
+    else:
+        data = random_transitions(args.env, args.fill, args.seed) if args.fill else None
     base_class, expanded_name, settings = PAIRS[args.base]
     base, expanded = args.base, expanded_name.lower()
 
@@ -161,6 +193,14 @@ def train_benchmark(args: argparse.Namespace) -> dict:
     }
     if args.upkeep_block:
         models[expanded].replay_buffer.memory.upkeep_block = args.upkeep_block
+    # transitions for pricing the parts: new keys, each stored once (two store timings a round, three rounds);
+    # random ones from a seed the fill did not use, or the saved run's next ones after the fill
+    n_fresh = 3 * 2 * max(part_writes(model, args.part_repeats) for model in models.values())
+    if saved is not None and len(saved["obs"]) < args.fill + n_fresh:
+        raise ValueError(
+            f"--fill-from {args.fill_from} holds {len(saved['obs'])} transitions: the fill takes {args.fill} and the "
+            f"parts need {n_fresh} more. Pass --fill {max(0, len(saved['obs']) - n_fresh)} or less."
+        )
     fill_seconds = {name: prefill(model, data) if data else 0.0 for name, model in models.items()}
     if not args.from_scratch:
         for model in models.values():
@@ -173,10 +213,10 @@ def train_benchmark(args: argparse.Namespace) -> dict:
             model.learn(args.chunk, reset_num_timesteps=False)
             seconds[name] += time.perf_counter() - start
     steps = max(1, args.steps // args.chunk) * args.chunk
-    # transitions for pricing the parts, from a seed the fill did not use: new keys, each stored once (two store
-    # timings a round, three rounds)
-    n_fresh = 3 * 2 * max(part_writes(model, args.part_repeats) for model in models.values())
-    fresh = random_transitions(args.env, n_fresh, args.seed + 1)
+    if saved is not None:
+        fresh = {key: value[args.fill : args.fill + n_fresh] for key, value in saved.items()}
+    else:
+        fresh = random_transitions(args.env, n_fresh, args.seed + 1)
     parts = time_parts(models, args.batch_size, fresh, repeats=args.part_repeats, rounds=3)
     memory = models[expanded].replay_buffer.memory
     tensors = [t for t in vars(memory).values() if isinstance(t, th.Tensor)]
@@ -185,6 +225,7 @@ def train_benchmark(args: argparse.Namespace) -> dict:
     memory_bytes = sum(t.numel() * t.element_size() for t in tensors)
     result = {
         "env": args.env,
+        "fill_from": args.fill_from,
         "gym_version": gym.__version__,
         "torch_version": th.__version__,
         "device": args.device,
@@ -287,6 +328,9 @@ def main() -> None:
     parser.add_argument("--env", default="Hopper-v5")
     parser.add_argument("--buffer-size", type=int, default=100_000)
     parser.add_argument("--fill", type=int, default=100_000, help="transitions stored before timing")
+    parser.add_argument(
+        "--fill-from", default=None, help="a saved ERSAC model.zip: fill with the transitions of its memory, not random ones"
+    )
     parser.add_argument("--steps", type=int, default=2000, help="timed env steps per algorithm")
     parser.add_argument("--chunk", type=int, default=250, help="env steps per alternating chunk")
     parser.add_argument("--batch-size", type=int, default=256)
