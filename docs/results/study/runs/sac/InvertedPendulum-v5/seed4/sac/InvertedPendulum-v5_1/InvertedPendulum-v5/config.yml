@@ -5,7 +5,7 @@
     - 100000
   - - callback
     - - sb3_ersac.common.callbacks.CSVLogCallback:
-          folder: /work/main/docs/results/study/runs/sac/InvertedPendulum-v5/seed4
+          folder: /work/study-s16ip/runs/sac/InvertedPendulum-v5/seed4
       - sb3_ersac.common.callbacks.QBiasCallback:
           eval_freq: 2000
   - - ent_coef
