@@ -193,9 +193,10 @@ def train_benchmark(args: argparse.Namespace) -> dict:
     }
     if args.upkeep_block:
         models[expanded].replay_buffer.memory.upkeep_block = args.upkeep_block
-    # transitions for pricing the parts: new keys, each stored once (two store timings a round, three rounds);
+    # transitions for pricing the parts: new keys, each stored once (two store timings a round, in each round);
     # random ones from a seed the fill did not use, or the saved run's next ones after the fill
-    n_fresh = 3 * 2 * max(part_writes(model, args.part_repeats) for model in models.values())
+    part_rounds = 3
+    n_fresh = part_rounds * 2 * max(part_writes(model, args.part_repeats) for model in models.values())
     if saved is not None and len(saved["obs"]) < args.fill + n_fresh:
         raise ValueError(
             f"--fill-from {args.fill_from} holds {len(saved['obs'])} transitions: the fill takes {args.fill} and the "
@@ -217,7 +218,7 @@ def train_benchmark(args: argparse.Namespace) -> dict:
         fresh = {key: value[args.fill : args.fill + n_fresh] for key, value in saved.items()}
     else:
         fresh = random_transitions(args.env, n_fresh, args.seed + 1)
-    parts = time_parts(models, args.batch_size, fresh, repeats=args.part_repeats, rounds=3)
+    parts = time_parts(models, args.batch_size, fresh, repeats=args.part_repeats, rounds=part_rounds)
     memory = models[expanded].replay_buffer.memory
     tensors = [t for t in vars(memory).values() if isinstance(t, th.Tensor)]
     tensors += [t for d in vars(memory).values() if isinstance(d, dict) for t in d.values() if isinstance(t, th.Tensor)]
