@@ -2,7 +2,7 @@
 - - - algo
     - emac
   - - conf_file
-    - /work/snap/hyperparams/emac.yml
+    - /work/study-wt/sb3_ersac/hyperparams/emac.yml
   - - device
     - auto
   - - env
@@ -14,17 +14,17 @@
   - - eval_episodes
     - 10
   - - eval_freq
-    - 1000
+    - 100
   - - gym_packages
     - []
   - - hyperparams
     - callback:
       - sb3_ersac.common.callbacks.CSVLogCallback:
-          folder: /work/main/docs/results/study/runs/emac/InvertedPendulum-v5/seed2
+          folder: /work/study-s17ip-b/runs/emac/InvertedPendulum-v5/seed2
       - sb3_ersac.common.callbacks.QBiasCallback:
           eval_freq: 2000
   - - log_folder
-    - /work/main/docs/results/study/runs/emac/InvertedPendulum-v5/seed2
+    - /work/study-s17ip-b/runs/emac/InvertedPendulum-v5/seed2
   - - log_interval
     - -1
   - - max_total_trials

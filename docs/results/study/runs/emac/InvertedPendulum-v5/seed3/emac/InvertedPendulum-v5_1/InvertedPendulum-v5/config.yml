@@ -7,7 +7,7 @@
     - 100000
   - - callback
     - - sb3_ersac.common.callbacks.CSVLogCallback:
-          folder: /work/main/docs/results/study/runs/emac/InvertedPendulum-v5/seed3
+          folder: /work/study-s17ip-b/runs/emac/InvertedPendulum-v5/seed3
       - sb3_ersac.common.callbacks.QBiasCallback:
           eval_freq: 2000
   - - gamma
