@@ -193,7 +193,7 @@ def train_benchmark(args: argparse.Namespace) -> dict:
     }
     if args.upkeep_block:
         models[expanded].replay_buffer.memory.upkeep_block = args.upkeep_block
-    # transitions for pricing the parts: new keys, each stored once (two store timings a round, in each round);
+    # transitions for pricing the parts: new keys, each stored once (two store timings in each of the rounds);
     # random ones from a seed the fill did not use, or the saved run's next ones after the fill
     part_rounds = 3
     n_fresh = part_rounds * 2 * max(part_writes(model, args.part_repeats) for model in models.values())
