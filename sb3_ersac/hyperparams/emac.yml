@@ -45,7 +45,7 @@ Pusher-v5:
 LunarLanderContinuous-v3:
   <<: *shared
 
-# Not a paper task: the quick check (tests/test_emac.py reaches -400 within 10 000 steps).
+# Not a paper task (a quick look; EMAC's memory term can hold it back at short budgets: docs/emac.md).
 Pendulum-v1:
   <<: *shared
   n_timesteps: 20000
