@@ -59,3 +59,19 @@ def test_retrieval_benchmark_reports_each_size():
     assert set(result["sizes"]) == {"300", "600"}
     if platform.libc_ver()[0] == "glibc":
         assert result["mmap_threshold"] == 1 << 20
+
+
+def test_evaluation_benchmark_reports_both_ways_and_the_batch_difference(tmp_path):
+    import sb3_ersac
+
+    model = sb3_ersac.ERSAC("MlpPolicy", "Pendulum-v1", buffer_size=1000, learning_starts=100, seed=0)
+    model.learn(300)
+    model.save(tmp_path / "run.zip")
+    script = SPEED.parent / "evaluation.py"
+    command = [sys.executable, str(script), "ERSAC", str(tmp_path / "run.zip"), "Pendulum-v1", "--rounds", "1"]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    lines = done.stdout.strip().splitlines()
+    assert "ERSAC Pendulum-v1: median 1 env" in lines[-2] and "ratio" in lines[-2]
+    # the same states, one at a time and ten at a time: the same actions up to float32 rounding
+    assert float(lines[-1].rsplit(" ", 1)[1]) < 1e-5
