@@ -5,8 +5,8 @@
     python benchmarks/evaluation.py SAC run/Pusher-v5.zip Pusher-v5 --rounds 3
 
 Prints each evaluation's wall time, the median of each way and their ratio, and how far the actions of
-50 states chosen one at a time lie from the same states' actions chosen ten at a time (the act-time
-expansion does not depend on the batch; the networks' float32 products may, by an ulp or so).
+50 random-action states chosen one at a time lie from the same states' actions chosen ten at a time
+(float32 products may round differently in a batch, in stock SAC too).
 """
 
 from __future__ import annotations
@@ -14,10 +14,10 @@ from __future__ import annotations
 import argparse
 import time
 
-import gymnasium as gym
 import numpy as np
 import stable_baselines3
 import torch as th
+from speed import random_transitions  # benchmarks/speed.py, beside this script
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 
@@ -46,13 +46,7 @@ def main() -> None:
     one, ten = float(np.median(walls[1])), float(np.median(walls[10]))
     print(f"{args.algo} {args.env}: median 1 env {one:.2f} s, 10 envs {ten:.2f} s, ratio {one / ten:.2f}")
 
-    env = gym.make(args.env)
-    obs, _ = env.reset(seed=7)
-    states = []
-    for _ in range(50):
-        states.append(obs)
-        obs, *_ = env.step(env.action_space.sample())
-    batch = np.array(states, dtype=np.float32)
+    batch = random_transitions(args.env, 50, seed=7)["obs"][:, 0].astype(np.float32)
     one_by_one = np.concatenate([model.predict(state, deterministic=True)[0][None] for state in batch])
     ten_at_a_time = np.concatenate([model.predict(batch[i : i + 10], deterministic=True)[0] for i in range(0, 50, 10)])
     print(f"actions one at a time vs ten at a time: max |difference| {np.abs(one_by_one - ten_at_a_time).max():.3g}")

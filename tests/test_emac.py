@@ -347,11 +347,9 @@ def test_loaded_model_in_a_fresh_process_acts_identically(trained, tmp_path):
     obs = np.stack([env.observation_space.sample() for _ in range(20)])
     np.save(tmp_path / "obs.npy", obs)
     expected, _ = model.predict(obs, deterministic=True)
-    # one torch thread, as in this process (tests/conftest.py): another count may move an action by an ulp
     script = (
-        "import json, sys, numpy as np, torch\n"
+        "import json, sys, numpy as np\n"
         "from sb3_ersac import EMAC\n"
-        "torch.set_num_threads(1)\n"
         "model = EMAC.load(sys.argv[1])\n"
         "actions, _ = model.predict(np.load(sys.argv[2]), deterministic=True)\n"
         "print(json.dumps({'actions': actions.tolist(), 'alpha': model.alpha, 'noise': type(model.action_noise).__name__}))\n"

@@ -75,11 +75,8 @@ def test_a_loaded_model_in_a_fresh_process_acts_identically(expanded, tmp_path):
     expected, _ = model.predict(observations, deterministic=True)
     model.save(tmp_path / "model.zip")
     np.save(tmp_path / "obs.npy", observations)
-    # the child runs with the parent's one torch thread (tests/conftest.py): a different thread count may
-    # split a reduction differently and move an action by a float32 ulp, which is not a load defect
     script = (
-        "import sys, numpy as np, torch, sb3_ersac\n"
-        "torch.set_num_threads(1)\n"
+        "import sys, numpy as np, sb3_ersac\n"
         "model = getattr(sb3_ersac, sys.argv[1]).load(sys.argv[2])\n"
         "np.save(sys.argv[4], model.predict(np.load(sys.argv[3]), deterministic=True)[0])\n"
     )

@@ -35,11 +35,9 @@ def test_loaded_model_in_a_fresh_process_acts_identically(trained, tmp_path):
     obs = probe_observations()
     np.save(tmp_path / "obs.npy", obs)
     expected, _ = model.predict(obs, deterministic=True)
-    # one torch thread, as in this process (tests/conftest.py): another count may move an action by an ulp
     script = (
-        "import json, sys, numpy as np, torch\n"
+        "import json, sys, numpy as np\n"
         "from sb3_ersac import ERSAC\n"
-        "torch.set_num_threads(1)\n"
         "model = ERSAC.load(sys.argv[1])\n"
         "actions, _ = model.predict(np.load(sys.argv[2]), deterministic=True)\n"
         "print(json.dumps({'actions': actions.tolist(), 'slots': model.replay_buffer.memory.n_slots}))\n"
