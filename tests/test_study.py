@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -10,15 +11,25 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch as th
 from stable_baselines3.common.env_util import make_vec_env
 
 pytest.importorskip("rl_zoo3")
 
 import sb3_ersac
+from sb3_ersac import ERSAC
 from sb3_ersac.common.callbacks import read_csv_log
 from sb3_ersac.study.__main__ import main
 from sb3_ersac.study.report import write_report
-from sb3_ersac.study.runner import _Lock, mean_reward_scale, parse_seeds, parse_variant, plan, run_study
+from sb3_ersac.study.runner import (
+    _Lock,
+    check_same_settings,
+    mean_reward_scale,
+    parse_seeds,
+    parse_variant,
+    plan,
+    run_study,
+)
 from sb3_ersac.study.wrappers import ScaleReward
 
 TINY = {"n_timesteps": 400, "eval_freq": 200, "eval_episodes": 2, "bias_freq": 200}
@@ -52,6 +63,8 @@ def test_bad_grid_input_is_refused():
     with pytest.raises(ValueError, match="Unknown variant 'ersac-etax'"):
         plan(["ersac-etax"], ["Pendulum-v1"], [0])
     assert parse_seeds(["0-2", "7"]) == [0, 1, 2, 7]
+    with pytest.raises(ValueError, match=r"eval_envs must be between 1 and eval_episodes \(2\), got 3"):
+        plan(["sac"], ["Pendulum-v1"], [0], **TINY, eval_envs=3)
 
 
 def test_scale_reward_leaves_the_monitored_return_unscaled():
@@ -132,6 +145,42 @@ def test_finished_runs_with_other_params_are_refused(tiny_study):
         run_study(td3, study, workers=1, extra_params=asked)
     with pytest.raises(ValueError, match=r"\(asked: \(none\)\)"):
         run_study(td3, study, workers=1, extra_params=[])
+
+
+def test_finished_runs_with_other_eval_envs_are_refused(tiny_study, tmp_path):
+    study, specs = tiny_study
+    td3 = [spec for spec in specs if spec.variant == "td3"]
+    with pytest.raises(ValueError, match=r"trained with eval_envs=1 \(asked: 2\)"):
+        run_study(plan(["td3"], ["Pendulum-v1"], [0], **TINY, eval_envs=2), study, workers=1, extra_params=PARAMS)
+    # a run.json from before eval_envs was recorded was evaluated on one env
+    old = tmp_path / "old"
+    shutil.copytree(td3[0].folder(study), td3[0].folder(old))
+    record = td3[0].folder(old) / "run.json"
+    info = json.loads(record.read_text())
+    del info["eval_envs"]
+    record.write_text(json.dumps(info))
+    check_same_settings(td3[0], old, PARAMS)
+    with pytest.raises(ValueError, match=r"trained with eval_envs=1 \(asked: 2\)"):
+        check_same_settings(plan(["td3"], ["Pendulum-v1"], [0], **TINY, eval_envs=2)[0], old, PARAMS)
+
+
+def test_evaluating_on_more_envs_trains_the_same_model(tiny_study, tmp_path):
+    """The evaluation's envs change which episodes are evaluated, never what ERSAC learns: its act-time
+    retrieval only reads the memory."""
+    study, specs = tiny_study
+    batched = plan(["ersac"], ["Pendulum-v1"], [0], **TINY, eval_envs=2)
+    assert run_study(batched, tmp_path, workers=1, extra_params=PARAMS) == []
+    info = json.loads((batched[0].folder(tmp_path) / "run.json").read_text())
+    assert info["eval_envs"] == 2 and info["command"][info["command"].index("--n-eval-envs") + 1] == "2"
+    models = [
+        next(spec.folder(where).glob("ersac/Pendulum-v1_1/Pendulum-v1.zip"))
+        for spec, where in ((specs[0], study), (batched[0], tmp_path))
+    ]
+    one, two = (ERSAC.load(model, device="cpu").policy.state_dict() for model in models)
+    assert one.keys() == two.keys() and all(th.equal(one[name], two[name]) for name in one)
+    for spec, where in ((specs[0], study), (batched[0], tmp_path)):
+        with np.load(next(spec.folder(where).glob("*/Pendulum-v1_1/evaluations.npz"))) as data:
+            assert data["results"].shape == (2, 2)
 
 
 def test_a_run_killed_half_way_is_redone(tmp_path):

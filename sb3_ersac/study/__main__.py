@@ -30,6 +30,9 @@ def _add_grid_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("-n", "--n-timesteps", type=int, default=None, help="override the packaged budgets")
     parser.add_argument("--eval-freq", type=int, default=None, help="default 1000 (100 on InvertedPendulum), as the paper")
     parser.add_argument("--eval-episodes", type=int, default=10)
+    parser.add_argument(
+        "--eval-envs", type=int, default=1, help="evaluate the episodes on this many envs at once (same episodes, faster)"
+    )
     parser.add_argument("--bias-freq", type=int, default=None, help="Q-bias every this many steps (default: 10 per run)")
     parser.add_argument("--study-dir", default="logs/study")
 
@@ -37,7 +40,14 @@ def _add_grid_arguments(parser: argparse.ArgumentParser) -> None:
 def _specs(args: argparse.Namespace):
     variants = list(dict.fromkeys([*args.algos, *(eta_variant(eta) for eta in args.etas)]))
     return plan(
-        variants, args.envs, parse_seeds(args.seeds), args.n_timesteps, args.eval_freq, args.eval_episodes, args.bias_freq
+        variants,
+        args.envs,
+        parse_seeds(args.seeds),
+        args.n_timesteps,
+        args.eval_freq,
+        args.eval_episodes,
+        args.bias_freq,
+        args.eval_envs,
     )
 
 

@@ -98,6 +98,9 @@ class RunSpec:
     eval_freq: int
     eval_episodes: int
     bias_freq: int
+    # Parallel evaluation envs: the same 10 episodes of DESIGN.md section 4, one batched predict a step instead
+    # of ten single ones (benchmarks/evaluation.py); training is the same with any count.
+    eval_envs: int = 1
 
     @property
     def algo(self) -> str:
@@ -122,7 +125,9 @@ class RunSpec:
         """The ERSAC run whose reward scale this control run needs."""
         if self.variant != CONTROL:
             return None
-        return RunSpec("ersac", self.env, self.seed, self.n_timesteps, self.eval_freq, self.eval_episodes, self.bias_freq)
+        return RunSpec(
+            "ersac", self.env, self.seed, self.n_timesteps, self.eval_freq, self.eval_episodes, self.bias_freq, self.eval_envs
+        )
 
 
 def is_finished(spec: RunSpec, study_dir: Path) -> bool:
@@ -141,6 +146,7 @@ def plan(
     eval_freq: int | None = None,
     eval_episodes: int = 10,
     bias_freq: int | None = None,
+    eval_envs: int = 1,
 ) -> list[RunSpec]:
     """The grid in seed-major order (all of seed 0 first), so a study stopped early has whole seeds.
 
@@ -151,6 +157,8 @@ def plan(
         parse_variant(variant)
     if eval_episodes < 1:
         raise ValueError(f"eval_episodes must be a positive integer, got {eval_episodes}.")
+    if not 1 <= eval_envs <= eval_episodes:
+        raise ValueError(f"eval_envs must be between 1 and eval_episodes ({eval_episodes}), got {eval_envs}.")
     specs: list[RunSpec] = []
     for seed in seeds:
         for env in envs:
@@ -160,7 +168,7 @@ def plan(
                     continue
                 steps = n_timesteps or int(float(packaged_setting(algo, env, "n_timesteps")))
                 freq = eval_freq or default_eval_freq(env)
-                spec = RunSpec(variant, env, seed, steps, freq, eval_episodes, bias_freq or max(steps // 10, 1))
+                spec = RunSpec(variant, env, seed, steps, freq, eval_episodes, bias_freq or max(steps // 10, 1), eval_envs)
                 source = spec.source()
                 for needed in (source, spec):
                     if needed is not None and needed not in specs:
@@ -209,7 +217,8 @@ def train_command(spec: RunSpec, study_dir: Path, extra_params: Sequence[str], c
         params.append(f"env_wrapper:{wrapper!r}")
     params += list(extra_params)
     command = [sys.executable, "-m", "rl_zoo3.train", "--algo", spec.algo, "--env", spec.env, "--seed", str(spec.seed)]
-    command += ["--eval-freq", str(spec.eval_freq), "--eval-episodes", str(spec.eval_episodes), "-f", str(folder)]
+    command += ["--eval-freq", str(spec.eval_freq), "--eval-episodes", str(spec.eval_episodes)]
+    command += ["--n-eval-envs", str(spec.eval_envs), "-f", str(folder)]
     command += ["--conf-file", str(hyperparams_path(spec.algo)), "--num-threads", "1", "-n", str(spec.n_timesteps)]
     return [*command, "-params", *params]
 
@@ -230,6 +239,7 @@ def _write_run_info(
         "eval_freq": spec.eval_freq,
         "eval_episodes": spec.eval_episodes,
         "bias_freq": spec.bias_freq,
+        "eval_envs": spec.eval_envs,
         "eta": spec.eta,
         "reward_scale": mean_reward_scale(folder / "progress.csv", spec.algo) if spec.algo in EXPANDED else None,
         "control_scale": control_scale,
@@ -309,7 +319,9 @@ def _die_with_parent() -> None:
         ctypes.CDLL(None).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
 
 
-RUN_SETTINGS = ("n_timesteps", "eval_freq", "eval_episodes", "bias_freq")
+RUN_SETTINGS = ("n_timesteps", "eval_freq", "eval_episodes", "bias_freq", "eval_envs")
+# what a run.json written before a setting existed was trained with
+_SETTING_BEFORE_RECORDED = {"eval_envs": 1}
 
 
 # -params entries that the study itself sets (train_command); the rest came from the user's --params.
@@ -328,9 +340,9 @@ def check_same_settings(spec: RunSpec, study_dir: Path, extra_params: Sequence[s
     ``--params`` included."""
     recorded = read_run_info(spec, study_dir)
     differ = [
-        f"{name}={recorded.get(name)} (asked: {getattr(spec, name)})"
+        f"{name}={recorded.get(name, _SETTING_BEFORE_RECORDED.get(name))} (asked: {getattr(spec, name)})"
         for name in RUN_SETTINGS
-        if recorded.get(name) != getattr(spec, name)
+        if recorded.get(name, _SETTING_BEFORE_RECORDED.get(name)) != getattr(spec, name)
     ]
     trained_params = recorded_extra_params(recorded)
     if sorted(trained_params) != sorted(extra_params):
