@@ -72,6 +72,7 @@ def test_evaluation_benchmark_reports_both_ways_and_the_batch_difference(tmp_pat
     done = subprocess.run(command, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
     lines = done.stdout.strip().splitlines()
-    assert "ERSAC Pendulum-v1: median 1 env" in lines[-2] and "ratio" in lines[-2]
+    assert "ERSAC Pendulum-v1: median 1 env" in lines[-3] and "ratio" in lines[-3]
     # the same states, one at a time and ten at a time: the same actions up to float32 rounding
-    assert float(lines[-1].rsplit(" ", 1)[1]) < 1e-5
+    assert float(lines[-2].rsplit(" ", 1)[1]) < 1e-5
+    assert "(n=10)" in lines[-1] and 0.0 <= float(lines[-1].rsplit(" ", 1)[1]) <= 1.0
