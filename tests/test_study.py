@@ -209,6 +209,7 @@ def test_report_of_a_tiny_real_study(tiny_study, tmp_path):
     study, specs = tiny_study
     written = {path.name for path in write_report(study, tmp_path)}
     assert {"table.md", "table.csv", "table_final.md", "curves.png", "curves.csv", "runs.csv", "summary.md"} <= written
+    assert [row.split(",")[-2] for row in (tmp_path / "runs.csv").read_text().splitlines()] == ["eval_envs"] + ["1"] * 3
     assert {"qbias.png", "qbias.csv", "qbias_final.md", "qbias_final_task.md", "table_curve_mean.md"} <= written
     # today's callback: every variant's bias in its critic's units, REDQ-normalised, and in the task's units
     final_bias = (tmp_path / "qbias_final.md").read_text()

@@ -727,7 +727,11 @@ def _write_eta_ablation(rows: list[dict], out_dir: Path) -> list[Path]:
 def run_rows(runs: list[StudyRun]) -> list[dict]:
     """One row per finished run: the raw material of every table and figure."""
     keys = ("variant", "env", "seed", "n_timesteps", "eta", "reward_scale", "control_scale", "wall_s", "finished")
-    return [{**{key: run.info.get(key) for key in keys}, "score": run.score} for run in runs]
+    # a run.json from before the runner recorded eval_envs was evaluated on one env
+    return [
+        {**{key: run.info.get(key) for key in keys}, "eval_envs": run.info.get("eval_envs", 1), "score": run.score}
+        for run in runs
+    ]
 
 
 def _write_summary(
