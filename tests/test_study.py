@@ -23,8 +23,8 @@ from sb3_ersac.study.__main__ import main
 from sb3_ersac.study.report import write_report
 from sb3_ersac.study.runner import (
     _Lock,
-    check_same_settings,
     mean_reward_scale,
+    note_other_eval_envs,
     parse_seeds,
     parse_variant,
     plan,
@@ -147,11 +147,13 @@ def test_finished_runs_with_other_params_are_refused(tiny_study):
         run_study(td3, study, workers=1, extra_params=[])
 
 
-def test_finished_runs_with_other_eval_envs_are_refused(tiny_study, tmp_path):
+def test_finished_runs_with_other_eval_envs_are_kept_with_a_note(tiny_study, tmp_path, capsys):
+    """The evaluation's envs do not train the run (next test), so a finished run is kept, and said so."""
     study, specs = tiny_study
-    td3 = [spec for spec in specs if spec.variant == "td3"]
-    with pytest.raises(ValueError, match=r"trained with eval_envs=1 \(asked: 2\)"):
-        run_study(plan(["td3"], ["Pendulum-v1"], [0], **TINY, eval_envs=2), study, workers=1, extra_params=PARAMS)
+    td3 = plan(["td3"], ["Pendulum-v1"], [0], **TINY, eval_envs=2)
+    assert run_study(td3, study, workers=1, extra_params=PARAMS) == []
+    out = capsys.readouterr().out
+    assert "note: td3 Pendulum-v1 seed 0 was evaluated on 1 env(s), not 2; kept" in out and "0 to train" in out
     # a run.json from before eval_envs was recorded was evaluated on one env
     old = tmp_path / "old"
     shutil.copytree(td3[0].folder(study), td3[0].folder(old))
@@ -159,9 +161,8 @@ def test_finished_runs_with_other_eval_envs_are_refused(tiny_study, tmp_path):
     info = json.loads(record.read_text())
     del info["eval_envs"]
     record.write_text(json.dumps(info))
-    check_same_settings(td3[0], old, PARAMS)
-    with pytest.raises(ValueError, match=r"trained with eval_envs=1 \(asked: 2\)"):
-        check_same_settings(plan(["td3"], ["Pendulum-v1"], [0], **TINY, eval_envs=2)[0], old, PARAMS)
+    assert note_other_eval_envs(td3[0], old) == note_other_eval_envs(td3[0], study)
+    assert note_other_eval_envs(specs[2], old) is None
 
 
 def test_evaluating_on_more_envs_trains_the_same_model(tiny_study, tmp_path):

@@ -98,8 +98,9 @@ class RunSpec:
     eval_freq: int
     eval_episodes: int
     bias_freq: int
-    # Parallel evaluation envs: the same 10 episodes of DESIGN.md section 4, one batched predict a step instead
-    # of ten single ones (benchmarks/evaluation.py); training is the same with any count.
+    # Parallel evaluation envs: DESIGN.md section 4's 10 episodes, one batched predict a step instead of ten
+    # single ones (benchmarks/evaluation.py); training is the same with any count, so it is not a setting
+    # that a resume must match (note_other_eval_envs).
     eval_envs: int = 1
 
     @property
@@ -319,9 +320,7 @@ def _die_with_parent() -> None:
         ctypes.CDLL(None).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
 
 
-RUN_SETTINGS = ("n_timesteps", "eval_freq", "eval_episodes", "bias_freq", "eval_envs")
-# what a run.json written before a setting existed was trained with
-_SETTING_BEFORE_RECORDED = {"eval_envs": 1}
+RUN_SETTINGS = ("n_timesteps", "eval_freq", "eval_episodes", "bias_freq")
 
 
 # -params entries that the study itself sets (train_command); the rest came from the user's --params.
@@ -340,9 +339,9 @@ def check_same_settings(spec: RunSpec, study_dir: Path, extra_params: Sequence[s
     ``--params`` included."""
     recorded = read_run_info(spec, study_dir)
     differ = [
-        f"{name}={recorded.get(name, _SETTING_BEFORE_RECORDED.get(name))} (asked: {getattr(spec, name)})"
+        f"{name}={recorded.get(name)} (asked: {getattr(spec, name)})"
         for name in RUN_SETTINGS
-        if recorded.get(name, _SETTING_BEFORE_RECORDED.get(name)) != getattr(spec, name)
+        if recorded.get(name) != getattr(spec, name)
     ]
     trained_params = recorded_extra_params(recorded)
     if sorted(trained_params) != sorted(extra_params):
@@ -352,6 +351,20 @@ def check_same_settings(spec: RunSpec, study_dir: Path, extra_params: Sequence[s
             f"{spec.label} in {study_dir} was trained with {', '.join(differ)}: resume this study with the settings "
             "it was started with (see its run.json files), or use another --study-dir."
         )
+
+
+def recorded_eval_envs(info: dict) -> int:
+    """The evaluation envs of a finished run; a ``run.json`` from before the runner recorded them: one."""
+    return int(info.get("eval_envs", 1))
+
+
+def note_other_eval_envs(spec: RunSpec, study_dir: Path) -> str | None:
+    """A finished run evaluated on another number of envs is kept, with this note: the envs change which
+    random starts the evaluation episodes get, not their distribution, and not the training."""
+    trained = recorded_eval_envs(read_run_info(spec, study_dir))
+    if trained == spec.eval_envs:
+        return None
+    return f"note: {spec.label} was evaluated on {trained} env(s), not {spec.eval_envs}; kept (the same training)"
 
 
 def _alive(pid: int) -> bool:
@@ -491,6 +504,9 @@ def run_study(
         for spec in specs:
             if spec not in scheduler.todo:
                 check_same_settings(spec, study_dir, extra_params)
+                note = note_other_eval_envs(spec, study_dir)
+                if note:
+                    print(note, flush=True)
         print(
             f"study {study_dir}: {len(specs)} runs, {len(specs) - len(scheduler.todo)} already finished, "
             f"{len(scheduler.todo)} to train, {workers} workers",
