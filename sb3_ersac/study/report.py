@@ -724,12 +724,16 @@ def _write_eta_ablation(rows: list[dict], out_dir: Path) -> list[Path]:
     return [_save(figure, out_dir / "eta_ablation.png"), _write_csv(out_dir / "eta_ablation.csv", rows)]
 
 
+def recorded_eval_envs(info: dict) -> int:
+    """The evaluation envs of a finished run; a ``run.json`` from before the runner recorded them: one."""
+    return int(info.get("eval_envs", 1))
+
+
 def run_rows(runs: list[StudyRun]) -> list[dict]:
     """One row per finished run: the raw material of every table and figure."""
     keys = ("variant", "env", "seed", "n_timesteps", "eta", "reward_scale", "control_scale", "wall_s", "finished")
-    # a run.json from before the runner recorded eval_envs was evaluated on one env
     return [
-        {**{key: run.info.get(key) for key in keys}, "eval_envs": run.info.get("eval_envs", 1), "score": run.score}
+        {**{key: run.info.get(key) for key in keys}, "eval_envs": recorded_eval_envs(run.info), "score": run.score}
         for run in runs
     ]
 

@@ -39,7 +39,7 @@ from pathlib import Path
 import yaml
 
 from sb3_ersac.common.callbacks import read_csv_log
-from sb3_ersac.study.report import find_runs
+from sb3_ersac.study.report import find_runs, recorded_eval_envs
 from sb3_ersac.zoo import hyperparams_path
 
 ALGORITHMS = ("ersac", "sac", "td3", "ddpg", "emac", "ertd3", "tqc", "ertqc", "crossq", "ercrossq")
@@ -351,11 +351,6 @@ def check_same_settings(spec: RunSpec, study_dir: Path, extra_params: Sequence[s
             f"{spec.label} in {study_dir} was trained with {', '.join(differ)}: resume this study with the settings "
             "it was started with (see its run.json files), or use another --study-dir."
         )
-
-
-def recorded_eval_envs(info: dict) -> int:
-    """The evaluation envs of a finished run; a ``run.json`` from before the runner recorded them: one."""
-    return int(info.get("eval_envs", 1))
 
 
 def note_other_eval_envs(spec: RunSpec, study_dir: Path) -> str | None:
