@@ -23,8 +23,8 @@ from sb3_ersac.study.__main__ import main
 from sb3_ersac.study.report import write_report
 from sb3_ersac.study.runner import (
     _Lock,
+    check_same_settings,
     mean_reward_scale,
-    note_other_eval_envs,
     parse_seeds,
     parse_variant,
     plan,
@@ -161,8 +161,8 @@ def test_finished_runs_with_other_eval_envs_are_kept_with_a_note(tiny_study, tmp
     info = json.loads(record.read_text())
     del info["eval_envs"]
     record.write_text(json.dumps(info))
-    assert note_other_eval_envs(td3[0], old) == note_other_eval_envs(td3[0], study)
-    assert note_other_eval_envs(specs[2], old) is None
+    assert check_same_settings(td3[0], old, PARAMS) == check_same_settings(td3[0], study, PARAMS)
+    assert check_same_settings(specs[2], old, PARAMS) is None
 
 
 def test_evaluating_on_more_envs_trains_the_same_model(tiny_study, tmp_path):

@@ -33,7 +33,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import yaml
@@ -100,7 +100,7 @@ class RunSpec:
     bias_freq: int
     # Parallel evaluation envs: DESIGN.md section 4's 10 episodes, one batched predict a step instead of ten
     # single ones (benchmarks/evaluation.py); training is the same with any count, so it is not a setting
-    # that a resume must match (note_other_eval_envs).
+    # that a resume must match (check_same_settings notes it).
     eval_envs: int = 1
 
     @property
@@ -126,9 +126,7 @@ class RunSpec:
         """The ERSAC run whose reward scale this control run needs."""
         if self.variant != CONTROL:
             return None
-        return RunSpec(
-            "ersac", self.env, self.seed, self.n_timesteps, self.eval_freq, self.eval_episodes, self.bias_freq, self.eval_envs
-        )
+        return replace(self, variant="ersac")
 
 
 def is_finished(spec: RunSpec, study_dir: Path) -> bool:
@@ -334,9 +332,10 @@ def recorded_extra_params(info: dict) -> list[str]:
     return [param for param in given if not param.startswith(_STUDY_PARAMS)]
 
 
-def check_same_settings(spec: RunSpec, study_dir: Path, extra_params: Sequence[str] = ()) -> None:
+def check_same_settings(spec: RunSpec, study_dir: Path, extra_params: Sequence[str] = ()) -> str | None:
     """Refuse to count a finished run that was trained with other settings than the ones asked for,
-    ``--params`` included."""
+    ``--params`` included. A run evaluated on another number of envs is kept, with the note returned: the
+    envs change which random starts the evaluation episodes get, not their distribution, and not the training."""
     recorded = read_run_info(spec, study_dir)
     differ = [
         f"{name}={recorded.get(name)} (asked: {getattr(spec, name)})"
@@ -351,15 +350,10 @@ def check_same_settings(spec: RunSpec, study_dir: Path, extra_params: Sequence[s
             f"{spec.label} in {study_dir} was trained with {', '.join(differ)}: resume this study with the settings "
             "it was started with (see its run.json files), or use another --study-dir."
         )
-
-
-def note_other_eval_envs(spec: RunSpec, study_dir: Path) -> str | None:
-    """A finished run evaluated on another number of envs is kept, with this note: the envs change which
-    random starts the evaluation episodes get, not their distribution, and not the training."""
-    trained = recorded_eval_envs(read_run_info(spec, study_dir))
-    if trained == spec.eval_envs:
+    evaluated_on = recorded_eval_envs(recorded)
+    if evaluated_on == spec.eval_envs:
         return None
-    return f"note: {spec.label} was evaluated on {trained} env(s), not {spec.eval_envs}; kept (the same training)"
+    return f"note: {spec.label} was evaluated on {evaluated_on} env(s), not {spec.eval_envs}; kept (the same training)"
 
 
 def _alive(pid: int) -> bool:
@@ -498,8 +492,7 @@ def run_study(
         scheduler = _Scheduler(specs, study_dir, workers, extra_params)
         for spec in specs:
             if spec not in scheduler.todo:
-                check_same_settings(spec, study_dir, extra_params)
-                note = note_other_eval_envs(spec, study_dir)
+                note = check_same_settings(spec, study_dir, extra_params)
                 if note:
                     print(note, flush=True)
         print(
