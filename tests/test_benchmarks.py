@@ -76,3 +76,36 @@ def test_evaluation_benchmark_reports_both_ways_and_the_batch_difference(tmp_pat
     # the same states, one at a time and ten at a time: the same actions up to float32 rounding
     assert float(lines[-2].rsplit(" ", 1)[1]) < 1e-5
     assert "(n=10)" in lines[-1] and 0.0 <= float(lines[-1].rsplit(" ", 1)[1]) <= 1.0
+
+
+def test_orientation_check_reports_each_runs_episode(tmp_path):
+    import gymnasium as gym
+    import numpy as np
+
+    import sb3_ersac
+
+    model = sb3_ersac.ERSAC("MlpPolicy", "HalfCheetah-v5", buffer_size=1000, learning_starts=100, seed=0)
+    model.learn(200)
+    run_dir, unfinished = tmp_path / "seed0", tmp_path / "seed1"
+    (run_dir / "ersac" / "HalfCheetah-v5_1").mkdir(parents=True)
+    unfinished.mkdir()
+    model.save(run_dir / "ersac" / "HalfCheetah-v5_1" / "HalfCheetah-v5.zip")
+    script = SPEED.parent / "halfcheetah_orientation.py"
+    command = [sys.executable, str(script), str(run_dir), str(unfinished), "--seed", "7"]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    first, second = done.stdout.strip().splitlines()[-2:]
+    # the same episode by hand: the saved model, deterministic, reset with the seed given
+    env = gym.make("HalfCheetah-v5")
+    obs, _ = env.reset(seed=7)
+    episode_return, angles, done_episode = 0.0, [], False
+    while not done_episode:
+        obs, reward, terminated, truncated, _ = env.step(model.predict(obs, deterministic=True)[0])
+        episode_return += float(reward)
+        angles.append(obs[1])
+        done_episode = terminated or truncated
+    upside_down = np.mean(np.cos(angles) < 0)
+    assert first == (
+        f"{run_dir}: return {episode_return:.1f}, mean torso angle {np.mean(angles):.2f} rad, upside down {upside_down:.0%}"
+    )
+    assert second.startswith(f"{unfinished}: no final HalfCheetah-v5 model")
