@@ -13,27 +13,34 @@ the runs' final ``HalfCheetah-v5.zip`` (not committed: they exist only on the ma
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import torch as th
-from stable_baselines3 import SAC
+from rl_zoo3.utils import ALGOS
 from stable_baselines3.common.base_class import BaseAlgorithm
 
-from sb3_ersac import EMAC, ERSAC
+from sb3_ersac.study.report import find_runs
+from sb3_ersac.zoo import register
 
 ENV_ID = "HalfCheetah-v5"
-ALGORITHMS: dict[str, type[BaseAlgorithm]] = {"ersac": ERSAC, "emac": EMAC, "sac": SAC}
 
 
 def final_model(run_dir: Path) -> tuple[type[BaseAlgorithm], Path] | None:
-    """The class and path of a study run's final model (rl-zoo3's ``<algo>/<env>_1/<env>.zip``), if it has one."""
-    for folder, algorithm in ALGORITHMS.items():
-        path = run_dir / folder / f"{ENV_ID}_1" / f"{ENV_ID}.zip"
-        if path.exists():
-            return algorithm, path
-    return None
+    """The class and path of a finished study run's final model, if this machine has it.
+
+    The algorithm is the one the run's ``run.json`` records, its model the one the study's own finder
+    (:func:`~sb3_ersac.study.report.find_runs`) finds saved."""
+    info_file = run_dir / "run.json"
+    if not info_file.is_file():
+        return None
+    algo = json.loads(info_file.read_text())["algo"]
+    found = find_runs(run_dir, algo, ENV_ID)
+    if not found:
+        return None
+    return ALGOS[algo], found[-1].path / f"{ENV_ID}.zip"
 
 
 def orientation(model: BaseAlgorithm, seed: int) -> tuple[float, float, float]:
@@ -59,11 +66,12 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=123, help="the episode's reset seed")
     args = parser.parse_args()
     th.set_num_threads(1)
+    register()  # rl-zoo3's ALGOS gets ersac and emac also where the start-up hook is off
     for run_dir in args.run_dirs:
         found = final_model(run_dir)
         if found is None:
             # a glob over the study also meets runs still training and runs trained on another machine
-            print(f"{run_dir}: no final {ENV_ID} model of {sorted(ALGORITHMS)} (unfinished, or trained elsewhere)")
+            print(f"{run_dir}: no final {ENV_ID} model (unfinished, or trained elsewhere)")
             continue
         algorithm, path = found
         episode_return, mean_angle, upside_down = orientation(algorithm.load(path, device="cpu"), args.seed)

@@ -83,19 +83,20 @@ def test_orientation_check_reports_each_runs_episode(tmp_path):
     import numpy as np
 
     import sb3_ersac
+    from sb3_ersac.study.runner import plan, run_study
 
-    model = sb3_ersac.ERSAC("MlpPolicy", "HalfCheetah-v5", buffer_size=1000, learning_starts=100, seed=0)
-    model.learn(200)
-    run_dir, unfinished = tmp_path / "seed0", tmp_path / "seed1"
-    (run_dir / "ersac" / "HalfCheetah-v5_1").mkdir(parents=True)
+    # a tiny real study: the script must find the model where the study's runner saves it
+    (spec,) = plan(["ersac"], ["HalfCheetah-v5"], [0], n_timesteps=200, eval_freq=100, eval_episodes=1, bias_freq=200)
+    assert run_study([spec], tmp_path, workers=1, extra_params=["learning_starts:100", "buffer_size:1000"]) == []
+    run_dir, unfinished = spec.folder(tmp_path), tmp_path / "unfinished"
     unfinished.mkdir()
-    model.save(run_dir / "ersac" / "HalfCheetah-v5_1" / "HalfCheetah-v5.zip")
     script = SPEED.parent / "halfcheetah_orientation.py"
     command = [sys.executable, str(script), str(run_dir), str(unfinished), "--seed", "7"]
     done = subprocess.run(command, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
     first, second = done.stdout.strip().splitlines()[-2:]
-    # the same episode by hand: the saved model, deterministic, reset with the seed given
+    # the same episode by hand: the run's final model, deterministic, reset with the seed given
+    model = sb3_ersac.ERSAC.load(run_dir / "ersac" / "HalfCheetah-v5_1" / "HalfCheetah-v5.zip", device="cpu")
     env = gym.make("HalfCheetah-v5")
     obs, _ = env.reset(seed=7)
     episode_return, angles, done_episode = 0.0, [], False
@@ -108,4 +109,4 @@ def test_orientation_check_reports_each_runs_episode(tmp_path):
     assert first == (
         f"{run_dir}: return {episode_return:.1f}, mean torso angle {np.mean(angles):.2f} rad, upside down {upside_down:.0%}"
     )
-    assert second.startswith(f"{unfinished}: no final HalfCheetah-v5 model")
+    assert second == f"{unfinished}: no final HalfCheetah-v5 model (unfinished, or trained elsewhere)"
