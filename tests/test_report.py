@@ -1,6 +1,7 @@
 """sb3_ersac.study.report on a tiny study written by hand in the runner's layout."""
 
 import csv
+import itertools
 import json
 
 import numpy as np
@@ -343,6 +344,13 @@ def test_statistics_of_a_study_on_paper_tasks(paper_study):
         half_width = scipy_stats.t.ppf(0.975, df) * np.sqrt(va + vb)
         assert float(row["ci_low"]) == pytest.approx(a.mean() - b.mean() - half_width)
         assert float(row["ci_high"]) == pytest.approx(a.mean() - b.mean() + half_width)
+        # the permutation test by enumeration: all 35 ways to split the 7 runs 4 / 3, twice the smaller tail
+        pooled = np.concatenate([a, b])
+        splits = [np.isin(np.arange(7), chosen) for chosen in itertools.combinations(range(7), 4)]
+        null = np.array([pooled[split].mean() - pooled[~split].mean() for split in splits])
+        observed = a.mean() - b.mean()
+        tails = min(np.mean(null <= observed + 1e-9), np.mean(null >= observed - 1e-9))
+        assert float(row["p_permutation"]) == pytest.approx(min(1.0, 2 * tails))
         assert (env, "ersac", "sac-rscale") in differences
     summary = (out / "summary.md").read_text()
     assert "Welch's t-test" in summary and "Pool: Hopper-v5, Walker2d-v5; seeds 0-2" in summary

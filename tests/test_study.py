@@ -1,5 +1,6 @@
 """The study runner and its report on a tiny real study (Pendulum-v1, a few hundred steps, rl-zoo3 subprocesses)."""
 
+import csv
 import json
 import os
 import shutil
@@ -210,7 +211,12 @@ def test_report_of_a_tiny_real_study(tiny_study, tmp_path):
     study, specs = tiny_study
     written = {path.name for path in write_report(study, tmp_path)}
     assert {"table.md", "table.csv", "table_final.md", "curves.png", "curves.csv", "runs.csv", "summary.md"} <= written
-    assert [row.split(",")[-2] for row in (tmp_path / "runs.csv").read_text().splitlines()] == ["eval_envs"] + ["1"] * 3
+    with open(tmp_path / "runs.csv") as runs_file, open(tmp_path / "table.csv") as table_file:
+        runs, cells = list(csv.DictReader(runs_file)), list(csv.DictReader(table_file))
+    assert [row["eval_envs"] for row in runs] == ["1"] * 3
+    # one seed a cell: each run's final performance is its cell's mean
+    finals = {(row["env"], row["variant"]): float(row["final_mean"]) for row in cells}
+    assert all(float(row["final"]) == pytest.approx(finals[row["env"], row["variant"]]) for row in runs)
     assert {"qbias.png", "qbias.csv", "qbias_final.md", "qbias_final_task.md", "table_curve_mean.md"} <= written
     # today's callback: every variant's bias in its critic's units, REDQ-normalised, and in the task's units
     final_bias = (tmp_path / "qbias_final.md").read_text()

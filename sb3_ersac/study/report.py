@@ -631,16 +631,20 @@ def _write_differences(differences: list[dict], out_dir: Path) -> tuple[list[Pat
     """``differences.csv`` and ``differences.md``: per task, ERSAC minus SAC and minus the control."""
     if not differences:
         return [], []
-    table = ["| Task | difference | runs | mean difference | 95% CI | p |", "|---|---|---|---|---|---|"]
+    table = ["| Task | difference | runs | mean difference | 95% CI | p (Welch) | p (permutation) |"]
+    table.append("|---|---|---|---|---|---|---|")
     for row in differences:
         interval = "–" if np.isnan(row["ci_low"]) else f"[{row['ci_low']:+.1f}, {row['ci_high']:+.1f}]"
-        p_value = "–" if np.isnan(row["p_value"]) else f"{row['p_value']:.3f}"
+        p_values = ["–" if np.isnan(row[key]) else f"{row[key]:.3f}" for key in ("p_value", "p_permutation")]
         pair, runs = f"{row['x']} - {row['y']}", f"{row['n_x']} vs {row['n_y']}"
-        table.append(f"| {row['env']} | {pair} | {runs} | {row['difference']:+.1f} | {interval} | {p_value} |")
+        table.append(f"| {row['env']} | {pair} | {runs} | {row['difference']:+.1f} | {interval} | {' | '.join(p_values)} |")
     text = "\n".join(table) + "\n"
     (out_dir / "differences.md").write_text(text)
     lines = ["### Per task: differences of final performance (Welch's t-test, two-sided; CI of the difference)", ""]
-    lines += ["No interval or p-value where a side has fewer than 2 runs.", "", text]
+    lines += [
+        "Beside Welch's p, a permutation test's (two-sided, exact over every split of the pooled runs), which does not"
+        " assume normal scores. No interval or p-value where a side has fewer than 2 runs.", "", text,
+    ]  # fmt: skip
     return [_write_csv(out_dir / "differences.csv", differences), out_dir / "differences.md"], lines
 
 
@@ -730,12 +734,14 @@ def recorded_eval_envs(info: dict) -> int:
 
 
 def run_rows(runs: list[StudyRun]) -> list[dict]:
-    """One row per finished run: the raw material of every table and figure."""
+    """One row per finished run: the raw material of every table and figure (``score`` is the best evaluation,
+    ``final`` the final performance)."""
     keys = ("variant", "env", "seed", "n_timesteps", "eta", "reward_scale", "control_scale", "wall_s", "finished")
-    return [
-        {**{key: run.info.get(key) for key in keys}, "eval_envs": recorded_eval_envs(run.info), "score": run.score}
-        for run in runs
-    ]
+    rows = []
+    for run in runs:
+        row = {key: run.info.get(key) for key in keys}
+        rows.append({**row, "eval_envs": recorded_eval_envs(run.info), "score": run.score, "final": run.final})
+    return rows
 
 
 def _write_summary(

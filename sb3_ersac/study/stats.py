@@ -1,5 +1,5 @@
 """Statistics of a study's final performance (DESIGN.md section 8): rliable's aggregates over the paper's tasks
-and, per task, the difference of two variants with Welch's t-test.
+and, per task, the difference of two variants with Welch's t-test and a permutation test.
 
 Every number here is of final performance (:attr:`~sb3_ersac.study.report.StudyRun.final`, the mean over the
 evaluations in the last 10% of training). rliable wants one ``(n_runs, n_tasks)`` matrix per variant, so the
@@ -157,16 +157,29 @@ def profile_rows(pool: ScorePool, taus: np.ndarray | None = None, reps: int = 20
 
 def difference_row(env: str, x: str, y: str, x_scores: np.ndarray, y_scores: np.ndarray) -> dict:
     """``mean(x) - mean(y)`` of final performance on one task, with the 95% CI and two-sided p-value of Welch's
-    t-test (unequal variances; the runs of the two variants are independent). NaN with fewer than 2 runs a side."""
+    t-test (unequal variances; the runs of the two variants are independent), and beside it the two-sided p-value
+    of a permutation test of the same difference, which assumes no normality: exact (every split of the pooled runs)
+    up to 100 000 splits, scipy's convention of twice the smaller one-sided p. NaN with fewer than 2 runs a side."""
     x_scores, y_scores = np.asarray(x_scores, dtype=float), np.asarray(y_scores, dtype=float)
     row = {"env": env, "x": x, "y": y, "n_x": len(x_scores), "n_y": len(y_scores)}
     row["difference"] = float(x_scores.mean() - y_scores.mean())
-    low = high = p_value = float("nan")
+    low = high = p_value = p_permutation = float("nan")
     if len(x_scores) >= 2 and len(y_scores) >= 2:
         result = stats.ttest_ind(x_scores, y_scores, equal_var=False)
         interval = result.confidence_interval(CONFIDENCE)
         low, high, p_value = float(interval.low), float(interval.high), float(result.pvalue)
-    return {**row, "ci_low": low, "ci_high": high, "p_value": p_value, "test": "Welch's t-test, two-sided"}
+        permutation = stats.permutation_test(
+            (x_scores, y_scores), _mean_difference, vectorized=True, n_resamples=100_000, rng=0
+        )
+        p_permutation = float(permutation.pvalue)
+    return {
+        **row, "ci_low": low, "ci_high": high, "p_value": p_value, "test": "Welch's t-test, two-sided",
+        "p_permutation": p_permutation,
+    }  # fmt: skip
+
+
+def _mean_difference(x: np.ndarray, y: np.ndarray, axis: int = -1) -> np.ndarray:
+    return x.mean(axis=axis) - y.mean(axis=axis)
 
 
 def difference_rows(
