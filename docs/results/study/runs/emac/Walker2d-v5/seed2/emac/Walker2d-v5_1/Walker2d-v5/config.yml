@@ -1,0 +1,38 @@
+!!python/object/apply:collections.OrderedDict
+- - - alpha
+    - 0.1
+  - - batch_size
+    - 256
+  - - buffer_size
+    - 100000
+  - - callback
+    - - sb3_ersac.common.callbacks.CSVLogCallback:
+          folder: /work/study-s28b/runs/emac/Walker2d-v5/seed2
+      - sb3_ersac.common.callbacks.QBiasCallback:
+          eval_freq: 10000
+  - - gamma
+    - 0.99
+  - - gradient_steps
+    - 1
+  - - key_dim
+    - 4
+  - - learning_rate
+    - 0.001
+  - - learning_starts
+    - 1000
+  - - n_neighbors
+    - 2
+  - - n_timesteps
+    - 100000.0
+  - - noise_std
+    - 0.1
+  - - noise_type
+    - normal
+  - - policy
+    - MlpPolicy
+  - - policy_kwargs
+    - dict(net_arch=[256, 256])
+  - - return_priority
+    - 0.5
+  - - train_freq
+    - 1
