@@ -159,7 +159,8 @@ def difference_row(env: str, x: str, y: str, x_scores: np.ndarray, y_scores: np.
     """``mean(x) - mean(y)`` of final performance on one task, with the 95% CI and two-sided p-value of Welch's
     t-test (unequal variances; the runs of the two variants are independent), and beside it the two-sided p-value
     of a permutation test of the same difference, which assumes no normality: exact (every split of the pooled runs)
-    up to 100 000 splits, scipy's convention of twice the smaller one-sided p. NaN with fewer than 2 runs a side."""
+    up to 100 000 splits, 100 000 random splits (seed 0) beyond; scipy's convention of twice the smaller one-sided
+    p. NaN with fewer than 2 runs a side."""
     x_scores, y_scores = np.asarray(x_scores, dtype=float), np.asarray(y_scores, dtype=float)
     row = {"env": env, "x": x, "y": y, "n_x": len(x_scores), "n_y": len(y_scores)}
     row["difference"] = float(x_scores.mean() - y_scores.mean())
