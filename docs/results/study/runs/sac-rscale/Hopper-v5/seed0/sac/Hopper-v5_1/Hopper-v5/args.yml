@@ -2,7 +2,7 @@
 - - - algo
     - sac
   - - conf_file
-    - /work/study-wt/sb3_ersac/hyperparams/sac.yml
+    - /work/study-wt-0a19c2a/sb3_ersac/hyperparams/sac.yml
   - - device
     - auto
   - - env
@@ -20,15 +20,15 @@
   - - hyperparams
     - callback:
       - sb3_ersac.common.callbacks.CSVLogCallback:
-          folder: /work/main/docs/results/study/runs/sac-rscale/Hopper-v5/seed0
+          folder: /work/study-s28a/runs/sac-rscale/Hopper-v5/seed0
       - sb3_ersac.common.callbacks.QBiasCallback:
           eval_freq: 10000
-          reward_scale: 1.4864056975342506
+          reward_scale: 1.484194474724623
       env_wrapper:
         sb3_ersac.study.wrappers.ScaleReward:
-          scale: 1.4864056975342506
+          scale: 1.484194474724623
   - - log_folder
-    - /work/main/docs/results/study/runs/sac-rscale/Hopper-v5/seed0
+    - /work/study-s28a/runs/sac-rscale/Hopper-v5/seed0
   - - log_interval
     - -1
   - - max_total_trials

@@ -5,15 +5,15 @@
     - 100000
   - - callback
     - - sb3_ersac.common.callbacks.CSVLogCallback:
-          folder: /work/main/docs/results/study/runs/sac-rscale/Hopper-v5/seed0
+          folder: /work/study-s28a/runs/sac-rscale/Hopper-v5/seed0
       - sb3_ersac.common.callbacks.QBiasCallback:
           eval_freq: 10000
-          reward_scale: 1.4864056975342506
+          reward_scale: 1.484194474724623
   - - ent_coef
     - auto_0.1
   - - env_wrapper
     - sb3_ersac.study.wrappers.ScaleReward:
-        scale: 1.4864056975342506
+        scale: 1.484194474724623
   - - gamma
     - 0.99
   - - gradient_steps
