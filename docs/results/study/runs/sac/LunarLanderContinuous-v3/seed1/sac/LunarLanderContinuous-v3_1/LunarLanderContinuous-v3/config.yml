@@ -5,7 +5,7 @@
     - 100000
   - - callback
     - - sb3_ersac.common.callbacks.CSVLogCallback:
-          folder: /work/main/docs/results/study/runs/sac/LunarLanderContinuous-v3/seed1
+          folder: /work/study-s28b/runs/sac/LunarLanderContinuous-v3/seed1
       - sb3_ersac.common.callbacks.QBiasCallback:
           eval_freq: 10000
   - - ent_coef
