@@ -2,7 +2,7 @@
 - - - algo
     - sac
   - - conf_file
-    - /work/snap/hyperparams/sac.yml
+    - /work/study-wt-0a19c2a/sb3_ersac/hyperparams/sac.yml
   - - device
     - auto
   - - env
@@ -20,11 +20,11 @@
   - - hyperparams
     - callback:
       - sb3_ersac.common.callbacks.CSVLogCallback:
-          folder: /work/main/docs/results/study/runs/sac/LunarLanderContinuous-v3/seed2
+          folder: /work/study-s29a/runs/sac/LunarLanderContinuous-v3/seed2
       - sb3_ersac.common.callbacks.QBiasCallback:
           eval_freq: 10000
   - - log_folder
-    - /work/main/docs/results/study/runs/sac/LunarLanderContinuous-v3/seed2
+    - /work/study-s29a/runs/sac/LunarLanderContinuous-v3/seed2
   - - log_interval
     - -1
   - - max_total_trials
