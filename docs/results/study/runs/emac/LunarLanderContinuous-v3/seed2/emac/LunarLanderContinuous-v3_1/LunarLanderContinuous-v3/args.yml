@@ -2,7 +2,7 @@
 - - - algo
     - emac
   - - conf_file
-    - /work/snap/hyperparams/emac.yml
+    - /work/study-wt-0a19c2a/sb3_ersac/hyperparams/emac.yml
   - - device
     - auto
   - - env
@@ -20,11 +20,11 @@
   - - hyperparams
     - callback:
       - sb3_ersac.common.callbacks.CSVLogCallback:
-          folder: /work/main/docs/results/study/runs/emac/LunarLanderContinuous-v3/seed2
+          folder: /work/study-s29d/runs/emac/LunarLanderContinuous-v3/seed2
       - sb3_ersac.common.callbacks.QBiasCallback:
           eval_freq: 10000
   - - log_folder
-    - /work/main/docs/results/study/runs/emac/LunarLanderContinuous-v3/seed2
+    - /work/study-s29d/runs/emac/LunarLanderContinuous-v3/seed2
   - - log_interval
     - -1
   - - max_total_trials

@@ -7,7 +7,7 @@
     - 100000
   - - callback
     - - sb3_ersac.common.callbacks.CSVLogCallback:
-          folder: /work/main/docs/results/study/runs/emac/LunarLanderContinuous-v3/seed2
+          folder: /work/study-s29d/runs/emac/LunarLanderContinuous-v3/seed2
       - sb3_ersac.common.callbacks.QBiasCallback:
           eval_freq: 10000
   - - gamma
