@@ -64,6 +64,7 @@ def test_bad_grid_input_is_refused():
     with pytest.raises(ValueError, match="Unknown variant 'ersac-etax'"):
         plan(["ersac-etax"], ["Pendulum-v1"], [0])
     assert parse_seeds(["0-2", "7"]) == [0, 1, 2, 7]
+    assert parse_seeds(["3-3", " 5 "]) == [3, 5]
     with pytest.raises(ValueError, match=r"eval_envs must be between 1 and eval_episodes \(2\), got 3"):
         plan(["sac"], ["Pendulum-v1"], [0], **TINY, eval_envs=3)
 
@@ -262,3 +263,22 @@ def test_a_killed_runner_takes_its_runs_with_it(tmp_path):
     (tmp_path / "runner.pid").write_text(str(os.getppid()))
     with pytest.raises(RuntimeError, match="Another runner"):
         _Lock(tmp_path).__enter__()
+
+
+def test_an_empty_or_reversed_seed_range_is_an_error(tmp_path, capsys):
+    """`--seeds 3-1` names no seed: an error with a nonzero exit, not an empty grid reported as complete."""
+    with pytest.raises(ValueError, match=r"^--seeds 3-1 is an empty range: put the lower seed first, as in 1-3\.$"):
+        parse_seeds(["3-1"])
+    for bad in ("0-4-5", "-1", "a"):
+        refusal = rf"^--seeds takes seeds \(integers from 0\) and ranges such as 0-4, got '{bad}'\.$"
+        with pytest.raises(ValueError, match=refusal):
+            parse_seeds([bad])
+    with pytest.raises(ValueError, match=r"^--seeds names no seed"):
+        parse_seeds([])
+    for command in ("run", "status"):
+        with pytest.raises(SystemExit) as stopped:
+            main([command, "--algos", "sac", "--envs", "Pendulum-v1", "--seeds", "3-1", "--study-dir", str(tmp_path)])
+        assert stopped.value.code == 2
+        last = capsys.readouterr().err.strip().splitlines()[-1]
+        assert last.endswith("error: --seeds 3-1 is an empty range: put the lower seed first, as in 1-3."), last
+    assert not list(tmp_path.iterdir())

@@ -79,6 +79,14 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _report_seeds(parser: argparse.ArgumentParser, text: list[str] | None) -> list[int] | None:
+    """``report --seeds``, or argparse's usage error (exit status 2) for a range that names no seed."""
+    try:
+        return None if text is None else parse_seeds(text)
+    except ValueError as error:
+        parser.error(str(error))
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -87,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
         # imported here: the report needs the study extra (rliable, scipy, matplotlib), training does not
         from sb3_ersac.study.report import write_report
 
-        seeds = None if args.seeds is None else parse_seeds(args.seeds)
+        seeds = _report_seeds(parser, args.seeds)
         written = write_report(args.study_dir, args.out, args.variants, only_seeds=seeds, matched_seeds=args.matched_seeds)
         if not written:
             print(f"{args.study_dir} has no finished runs yet: nothing to report.")

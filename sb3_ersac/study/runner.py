@@ -27,6 +27,7 @@ import importlib.metadata
 import json
 import os
 import platform
+import re
 import shutil
 import signal
 import subprocess
@@ -542,12 +543,18 @@ def missing(specs: Sequence[RunSpec], study_dir: str | os.PathLike) -> list[RunS
 
 
 def parse_seeds(text: Sequence[str]) -> list[int]:
-    """Seeds from ``0-4`` or ``0 1 2`` (or both)."""
+    """Seeds from ``0-4`` or ``0 1 2`` (or both); an empty or reversed range is refused, and so is a negative
+    seed, which rl-zoo3 would replace by a random one."""
     seeds: list[int] = []
     for part in text:
-        if "-" in part.strip("-"):
-            low, high = part.split("-")
-            seeds += list(range(int(low), int(high) + 1))
-        else:
-            seeds.append(int(part))
+        found = re.fullmatch(r"(\d+)(?:-(\d+))?", part.strip())
+        if found is None:
+            raise ValueError(f"--seeds takes seeds (integers from 0) and ranges such as 0-4, got {part!r}.")
+        low = int(found[1])
+        high = low if found[2] is None else int(found[2])
+        if high < low:
+            raise ValueError(f"--seeds {part} is an empty range: put the lower seed first, as in {high}-{low}.")
+        seeds += range(low, high + 1)
+    if not seeds:
+        raise ValueError("--seeds names no seed: give some, such as 0-4 or 0 1 2.")
     return seeds
