@@ -87,7 +87,8 @@ def test_orientation_check_reports_each_runs_episode(tmp_path):
 
     # a tiny real study: the script must find the model where the study's runner saves it
     (spec,) = plan(["ersac"], ["HalfCheetah-v5"], [0], n_timesteps=200, eval_freq=100, eval_episodes=1, bias_freq=200)
-    assert run_study([spec], tmp_path, workers=1, extra_params=["learning_starts:100", "buffer_size:1000"]) == []
+    params = ["learning_starts:100", "buffer_size:1000"]
+    assert run_study([spec], tmp_path, workers=1, extra_params=params, models=True) == []
     run_dir, unfinished = spec.folder(tmp_path), tmp_path / "unfinished"
     unfinished.mkdir()
     script = SPEED.parent / "halfcheetah_orientation.py"

@@ -1,13 +1,15 @@
-"""The study runner and its report on a tiny real study (Pendulum-v1, a few hundred steps, rl-zoo3 subprocesses)."""
+"""The study runner and its report on a tiny real study (Pendulum-v1, a few hundred steps, rl-zoo3 on a local Ray).
+
+The driver on a Ray cluster, and its faults, are tested in test_study_ray.py."""
 
 import csv
 import json
 import os
+import re
 import shutil
-import signal
+import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +18,7 @@ import torch as th
 from stable_baselines3.common.env_util import make_vec_env
 
 pytest.importorskip("rl_zoo3")
+pytest.importorskip("ray")
 
 import sb3_ersac
 from sb3_ersac import ERSAC
@@ -23,7 +26,8 @@ from sb3_ersac.common.callbacks import read_csv_log
 from sb3_ersac.study.__main__ import main
 from sb3_ersac.study.report import write_report
 from sb3_ersac.study.runner import (
-    _Lock,
+    LOCK_NAME,
+    StudyLock,
     check_same_settings,
     mean_reward_scale,
     parse_seeds,
@@ -35,7 +39,6 @@ from sb3_ersac.study.wrappers import ScaleReward
 
 TINY = {"n_timesteps": 400, "eval_freq": 200, "eval_episodes": 2, "bias_freq": 200}
 PARAMS = ["learning_starts:100", "buffer_size:2000"]
-CHILD_ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
 def test_plan_is_seed_major_and_complete():
@@ -86,7 +89,8 @@ def test_scale_reward_leaves_the_monitored_return_unscaled():
 def tiny_study(tmp_path_factory):
     study = tmp_path_factory.mktemp("study")
     specs = plan(["ersac", "sac-rscale", "td3"], ["Pendulum-v1"], [0], **TINY)
-    assert run_study(specs, study, workers=2, extra_params=PARAMS, poll_s=0.2) == []
+    # the default engine: a local Ray of 2 CPUs; models kept, for the test that loads them
+    assert run_study(specs, study, workers=2, extra_params=PARAMS, models=True) == []
     return study, specs
 
 
@@ -172,7 +176,7 @@ def test_evaluating_on_more_envs_trains_the_same_model(tiny_study, tmp_path):
     retrieval only reads the memory."""
     study, specs = tiny_study
     batched = plan(["ersac"], ["Pendulum-v1"], [0], **TINY, eval_envs=2)
-    assert run_study(batched, tmp_path, workers=1, extra_params=PARAMS) == []
+    assert run_study(batched, tmp_path, workers=1, extra_params=PARAMS, models=True) == []
     info = json.loads((batched[0].folder(tmp_path) / "run.json").read_text())
     assert info["eval_envs"] == 2 and info["command"][info["command"].index("--n-eval-envs") + 1] == "2"
     models = [
@@ -184,28 +188,6 @@ def test_evaluating_on_more_envs_trains_the_same_model(tiny_study, tmp_path):
     for spec, where in ((specs[0], study), (batched[0], tmp_path)):
         with np.load(next(spec.folder(where).glob("*/Pendulum-v1_1/evaluations.npz"))) as data:
             assert data["results"].shape == (2, 2)
-
-
-def test_a_run_killed_half_way_is_redone(tmp_path):
-    command = [sys.executable, "-m", "sb3_ersac.study", "run", "--algos", "sac", "--envs", "Pendulum-v1", "--seeds", "0"]
-    command += ["-n", "1500", "--eval-freq", "500", "--eval-episodes", "1", "--bias-freq", "1500", "--workers", "1"]
-    command += ["--study-dir", str(tmp_path), "--params", *PARAMS]
-    run_dir = tmp_path / "runs" / "sac" / "Pendulum-v1" / "seed0"
-    runner = subprocess.Popen(command, env=CHILD_ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    deadline = time.time() + 120
-    while not (run_dir / "sac").exists():  # rl-zoo3 has started writing the run
-        assert runner.poll() is None and time.time() < deadline, runner.stdout.read() if runner.poll() is not None else ""
-        time.sleep(0.2)
-    runner.send_signal(signal.SIGTERM)
-    output = runner.communicate(timeout=60)[0]
-    assert runner.returncode != 0 and "unfinished runs will be redone" in output, output
-    assert run_dir.exists() and not (run_dir / "run.json").exists()
-    assert not (tmp_path / "runner.pid").exists()
-
-    redo = subprocess.run(command, env=CHILD_ENV, capture_output=True, text=True, timeout=300)
-    assert redo.returncode == 0, redo.stdout + redo.stderr
-    assert "redoing sac Pendulum-v1 seed 0" in redo.stdout
-    assert json.loads((run_dir / "run.json").read_text())["n_timesteps"] == 1500
 
 
 def test_report_of_a_tiny_real_study(tiny_study, tmp_path):
@@ -229,42 +211,6 @@ def test_report_of_a_tiny_real_study(tiny_study, tmp_path):
         assert f"| {best:.1f} (1 seed, 400 steps) |" in table  # one seed: no spread
 
 
-def _processes_mentioning(text: str) -> list[int]:
-    found = []
-    for entry in os.listdir("/proc"):
-        try:
-            with open(f"/proc/{entry}/cmdline", "rb") as file:
-                if text.encode() in file.read():
-                    found.append(int(entry))
-        except (FileNotFoundError, ProcessLookupError, PermissionError, NotADirectoryError, ValueError):
-            continue
-    return found
-
-
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="children die with the runner on Linux only")
-def test_a_killed_runner_takes_its_runs_with_it(tmp_path):
-    command = [sys.executable, "-m", "sb3_ersac.study", "run", "--algos", "sac", "--envs", "Pendulum-v1", "--seeds", "0"]
-    command += ["-n", "5000", "--workers", "1", "--study-dir", str(tmp_path), "--params", *PARAMS]
-    runner = subprocess.Popen(command, env=CHILD_ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 120
-    while not (tmp_path / "runs" / "sac" / "Pendulum-v1" / "seed0" / "sac").exists():
-        assert runner.poll() is None and time.time() < deadline
-        time.sleep(0.2)
-    assert len(_processes_mentioning(str(tmp_path))) == 2  # the runner and its rl-zoo3 child
-    runner.kill()
-    runner.wait()
-    while _processes_mentioning(str(tmp_path)):
-        assert time.time() < deadline + 30, "the rl-zoo3 child outlived its runner"
-        time.sleep(0.2)
-    # the stale lock of a dead runner does not block the next one, a live runner's does
-    assert (tmp_path / "runner.pid").read_text() == str(runner.pid)
-    with _Lock(tmp_path):
-        assert (tmp_path / "runner.pid").read_text() == str(os.getpid())
-    (tmp_path / "runner.pid").write_text(str(os.getppid()))
-    with pytest.raises(RuntimeError, match="Another runner"):
-        _Lock(tmp_path).__enter__()
-
-
 def test_an_empty_or_reversed_seed_range_is_an_error(tmp_path, capsys):
     """`--seeds 3-1` names no seed: an error with a nonzero exit, not an empty grid reported as complete."""
     with pytest.raises(ValueError, match=r"^--seeds 3-1 is an empty range: put the lower seed first, as in 1-3\.$"):
@@ -282,3 +228,43 @@ def test_an_empty_or_reversed_seed_range_is_an_error(tmp_path, capsys):
         last = capsys.readouterr().err.strip().splitlines()[-1]
         assert last.endswith("error: --seeds 3-1 is an empty range: put the lower seed first, as in 1-3."), last
     assert not list(tmp_path.iterdir())
+
+
+def _lock_file(study: Path, **holder) -> None:
+    study.mkdir(parents=True, exist_ok=True)
+    (study / LOCK_NAME).write_text(json.dumps(holder))
+
+
+def test_a_study_held_by_a_live_driver_is_refused(tmp_path):
+    # this test's parent process stands for a driver that runs on this host
+    _lock_file(tmp_path, host=socket.gethostname(), pid=os.getppid(), since="2026-01-01T00:00:00+00:00")
+    with pytest.raises(RuntimeError) as refused:
+        StudyLock(tmp_path).__enter__()
+    assert str(refused.value) == (
+        f"Another driver (pid {os.getppid()} on this host, since 2026-01-01T00:00:00+00:00) is running the study in"
+        f" {tmp_path}: wait for it or stop it, or use another --study-dir."
+    )
+    # on another host the pid cannot be checked from here: refused, with what to do if that driver is gone
+    _lock_file(tmp_path, host="node-7", pid=12, since="2026-01-01T00:00:00+00:00")
+    lock = re.escape(str(tmp_path / LOCK_NAME))
+    refusal = rf"^Another driver \(pid 12 on host node-7, .* if no driver runs on node-7 any more, delete {lock}\.$"
+    with pytest.raises(RuntimeError, match=refusal):
+        StudyLock(tmp_path).__enter__()
+    assert json.loads((tmp_path / LOCK_NAME).read_text())["host"] == "node-7"  # left as it was
+
+
+def test_the_lock_of_a_dead_driver_on_this_host_is_taken_over(tmp_path, capsys):
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    _lock_file(tmp_path, host=socket.gethostname(), pid=dead.pid, since="2026-01-01T00:00:00+00:00")
+    with StudyLock(tmp_path):
+        holder = json.loads((tmp_path / LOCK_NAME).read_text())
+        assert (holder["host"], holder["pid"]) == (socket.gethostname(), os.getpid())
+        with pytest.raises(RuntimeError, match=rf"^Another driver \(pid {os.getpid()} on this host"):
+            StudyLock(tmp_path).__enter__()
+    assert f"its driver, pid {dead.pid} on this host, no longer runs" in capsys.readouterr().out
+    assert list(tmp_path.iterdir()) == []  # released, and nothing set aside is left
+    # a live pid that is not the process which took the lock (the pid was reused after the driver died)
+    _lock_file(tmp_path, host=socket.gethostname(), pid=os.getppid(), pid_start="0", since="2026-01-01T00:00:00+00:00")
+    with StudyLock(tmp_path):
+        assert json.loads((tmp_path / LOCK_NAME).read_text())["pid"] == os.getpid()

@@ -2,9 +2,11 @@
 
 Examples::
 
-    # Table 1 grid with the reward-scale control, 5 seeds, budgets from the packaged configs
+    # Table 1 grid with the reward-scale control, 5 seeds, budgets from the packaged configs, on a local Ray
     python -m sb3_ersac.study run --algos ersac sac sac-rscale td3 ddpg emac \\
         --envs Pendulum-v1 InvertedPendulum-v5 --seeds 0-4
+    # the same grid on a Ray cluster (started with `ray start`), from any machine of it
+    python -m sb3_ersac.study run --envs Hopper-v5 --seeds 0-4 --address auto
     # the eta ablation (the task's default eta is the ersac run itself)
     python -m sb3_ersac.study run --algos ersac --etas 0 0.05 0.25 0.5 0.75 1.0 --envs Pendulum-v1 --seeds 0-2
     python -m sb3_ersac.study status --algos ersac sac --envs Pendulum-v1 --seeds 0-4
@@ -19,7 +21,7 @@ import argparse
 import shlex
 import sys
 
-from sb3_ersac.study.runner import eta_variant, missing, parse_seeds, plan, run_study
+from sb3_ersac.study.runner import RunSpec, eta_variant, missing, parse_seeds, plan, run_study
 
 
 def _add_grid_arguments(parser: argparse.ArgumentParser) -> None:
@@ -37,18 +39,24 @@ def _add_grid_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--study-dir", default="logs/study")
 
 
-def _specs(args: argparse.Namespace):
+def _specs(parser: argparse.ArgumentParser, args: argparse.Namespace) -> list[RunSpec]:
+    """The grid of ``run`` and ``status``, or argparse's usage error (exit status 2) for arguments it refuses."""
+    if getattr(args, "address", None) is not None and args.workers is not None:
+        parser.error("--workers sets the CPUs of a local Ray; a cluster's are its nodes' (ray start --num-cpus).")
     variants = list(dict.fromkeys([*args.algos, *(eta_variant(eta) for eta in args.etas)]))
-    return plan(
-        variants,
-        args.envs,
-        parse_seeds(args.seeds),
-        args.n_timesteps,
-        args.eval_freq,
-        args.eval_episodes,
-        args.bias_freq,
-        args.eval_envs,
-    )
+    try:
+        return plan(
+            variants,
+            args.envs,
+            parse_seeds(args.seeds),
+            args.n_timesteps,
+            args.eval_freq,
+            args.eval_episodes,
+            args.bias_freq,
+            args.eval_envs,
+        )
+    except ValueError as error:
+        parser.error(str(error))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -60,8 +68,17 @@ def build_parser() -> argparse.ArgumentParser:
     run = commands.add_parser("run", help="train every missing run of the grid")
     _add_grid_arguments(run)
     run.add_argument(
-        "--workers", type=int, default=None, help="runs at a time, one torch thread each (default: the CPU count)"
+        "--workers",
+        type=int,
+        default=None,
+        help="CPUs of the local Ray, one run and one torch thread each (default: the CPU count)",
     )
+    run.add_argument(
+        "--address",
+        default=None,
+        help="join this Ray cluster instead of starting a local Ray: auto, host:port or ray://host:port",
+    )
+    run.add_argument("--models", action="store_true", help="also keep rl-zoo3's models (<algo>/<env>_1/*.zip)")
     run.add_argument("--dry-run", action="store_true", help="only list the runs to train")
     run.add_argument("--params", nargs="*", default=[], help="more rl-zoo3 -params for every run, e.g. learning_starts:100")
     status = commands.add_parser("status", help="list the runs of the grid that are missing, and the command that trains them")
@@ -100,10 +117,7 @@ def main(argv: list[str] | None = None) -> int:
         if not written:
             print(f"{args.study_dir} has no finished runs yet: nothing to report.")
         return 0
-    try:
-        specs = _specs(args)
-    except ValueError as error:
-        parser.error(str(error))
+    specs = _specs(parser, args)
     todo = missing(specs, args.study_dir)
     if args.command == "status" or args.dry_run:
         tail = "; missing:" if todo else "; nothing is missing."
@@ -116,11 +130,11 @@ def main(argv: list[str] | None = None) -> int:
             )
         return 0
     try:
-        failed = run_study(specs, args.study_dir, args.workers, args.params)
+        failed = run_study(specs, args.study_dir, args.workers, args.params, args.address, args.models)
     except KeyboardInterrupt as stopped:
-        print(stopped or "stopped; unfinished runs will be redone next time", flush=True)
+        print(str(stopped) or "stopped; unfinished runs will be redone next time", flush=True)
         return 130
-    except (ValueError, RuntimeError) as error:  # another runner holds the study; a run with other settings
+    except (ValueError, RuntimeError) as error:  # another driver holds the study; a run with other settings
         print(f"error: {error}", file=sys.stderr)
         return 2
     if failed:

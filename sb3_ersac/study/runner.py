@@ -1,12 +1,16 @@
-"""A resumable grid of rl-zoo3 training runs: every missing (variant, env, seed), a few at a time.
+"""A resumable grid of rl-zoo3 training runs on Ray: every missing (variant, env, seed), one CPU each.
 
 Each run is the literal ``python -m rl_zoo3.train`` command (:func:`train_command`) with sb3-ersac's packaged
-config of its algorithm, written to its own folder::
+config of its algorithm. It is a Ray task needing one CPU: by default on a local Ray started with ``workers``
+CPUs, or on a cluster given by address. The task trains in a scratch folder of the machine it runs on and
+returns the run's files; the driver (the process that runs :func:`run_study`) writes them into the study, so
+the workers need no shared filesystem::
 
     <study>/runs/<variant>/<env>/seed<k>/
         train.log                           the run's stdout and stderr
         progress.csv                        SB3's logger (CSVLogCallback), incl. the Q-bias rows
-        <algo>/<env>_1/evaluations.npz      rl-zoo3's EvalCallback
+        <algo>/<env>_1/evaluations.npz      rl-zoo3's EvalCallback (and its args.yml, config.yml, monitor file)
+        <algo>/<env>_1/*.zip                the models, only when asked for
         run.json                            written last, atomically: the run counts only once it exists
 
 A folder without ``run.json`` is a run that was stopped half-way: it is deleted and trained again, never
@@ -15,32 +19,37 @@ ER-TQC, CrossQ, ER-CrossQ beside their bases) plus two kinds of derived runs:
 
 * ``sac-rscale``: stock SAC whose rewards are multiplied by the mean reward scale ``|r^e| / |r|`` that the
   ERSAC run of the same env and seed saw (the control for "retrieval helps" against "a larger reward helps");
-  it waits for that ERSAC run.
+  its task takes the ERSAC task's reward scale as an argument, so Ray starts it once that run has finished.
 * ``ersac-eta<value>``: ERSAC with ``eta`` overridden (the ablation).
 """
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import datetime
 import importlib.metadata
 import json
+import logging
 import os
 import platform
 import re
 import shutil
 import signal
+import socket
 import subprocess
 import sys
+import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import yaml
 
 from sb3_ersac.common.callbacks import read_csv_log
-from sb3_ersac.study.report import find_runs, recorded_eval_envs
+from sb3_ersac.study.report import Run, StudyRun, find_runs, recorded_eval_envs
 from sb3_ersac.zoo import hyperparams_path
 
 ALGORITHMS = ("ersac", "sac", "td3", "ddpg", "emac", "ertd3", "tqc", "ertqc", "crossq", "ercrossq")
@@ -184,22 +193,10 @@ def mean_reward_scale(progress_csv: Path, algo: str = "ersac") -> float | None:
     return sum(values) / len(values) if values else None
 
 
-def _control_scale(spec: RunSpec, study_dir: Path) -> float | None:
-    """The reward scale a control run multiplies rewards by: its ERSAC run's mean; ``None`` for other runs."""
-    source = spec.source()
-    if source is None:
-        return None
-    scale = read_run_info(source, study_dir)["reward_scale"]
-    if scale is None:
-        raise RuntimeError(f"{source.label} logged no reward scale, so {spec.label} cannot be set up.")
-    return scale
-
-
-def train_command(spec: RunSpec, study_dir: Path, extra_params: Sequence[str], control_scale: float | None) -> list[str]:
-    """``python -m rl_zoo3.train`` for one run: sb3-ersac's packaged ``<algo>.yml`` (also for sac/td3/ddpg: the
-    shared settings of a fair comparison), one torch thread, the run's folder, and through ``-params`` the
+def train_command(spec: RunSpec, folder: Path, extra_params: Sequence[str], control_scale: float | None) -> list[str]:
+    """``python -m rl_zoo3.train`` for one run into ``folder``: sb3-ersac's packaged ``<algo>.yml`` (also for
+    sac/td3/ddpg: the shared settings of a fair comparison), one torch thread, and through ``-params`` the
     study's callbacks, the ablation's eta and the control's reward scale."""
-    folder = spec.folder(study_dir)
     # the control's critic learns c r: its bias is measured against the return of c r (DESIGN.md section 7)
     bias_kwargs: dict[str, float] = {"eval_freq": spec.bias_freq}
     if control_scale is not None:
@@ -219,46 +216,13 @@ def train_command(spec: RunSpec, study_dir: Path, extra_params: Sequence[str], c
     command = [sys.executable, "-m", "rl_zoo3.train", "--algo", spec.algo, "--env", spec.env, "--seed", str(spec.seed)]
     command += ["--eval-freq", str(spec.eval_freq), "--eval-episodes", str(spec.eval_episodes)]
     command += ["--n-eval-envs", str(spec.eval_envs), "-f", str(folder)]
+    # the config through the installed package (sb3_ersac.zoo), wherever its YAML files live in a checkout
     command += ["--conf-file", str(hyperparams_path(spec.algo)), "--num-threads", "1", "-n", str(spec.n_timesteps)]
     return [*command, "-params", *params]
 
 
-def _write_run_info(
-    spec: RunSpec, study_dir: Path, command: list[str], code: dict, wall_s: float, control_scale: float | None
-) -> dict:
-    folder = spec.folder(study_dir)
-    evaluations = find_runs(folder, spec.algo, spec.env, finished_only=True)
-    if not evaluations:
-        raise RuntimeError(f"{spec.label} exited cleanly but left no final model and evaluations in {folder}.")
-    info = {
-        "variant": spec.variant,
-        "algo": spec.algo,
-        "env": spec.env,
-        "seed": spec.seed,
-        "n_timesteps": spec.n_timesteps,
-        "eval_freq": spec.eval_freq,
-        "eval_episodes": spec.eval_episodes,
-        "bias_freq": spec.bias_freq,
-        "eval_envs": spec.eval_envs,
-        "eta": spec.eta,
-        "reward_scale": mean_reward_scale(folder / "progress.csv", spec.algo) if spec.algo in EXPANDED else None,
-        "control_scale": control_scale,
-        "best_mean_reward": evaluations[-1].best_mean_reward,
-        "wall_s": round(wall_s, 1),
-        "finished": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.platform()}",
-        "versions": _versions(),
-        "code": code,
-        "command": command,
-    }
-    temporary = folder / "run.json.tmp"
-    temporary.write_text(json.dumps(info, indent=2) + "\n")
-    os.replace(temporary, folder / "run.json")
-    return info
-
-
 def _code_version() -> dict[str, str | bool | None]:
-    """Where the children's sb3_ersac lives, its git commit and whether its code differs from it."""
+    """Where the worker's sb3_ersac lives, its git commit and whether its code differs from it."""
 
     def git(*args: str) -> str | None:
         try:
@@ -273,7 +237,7 @@ def _code_version() -> dict[str, str | bool | None]:
 
 
 def _versions() -> dict[str, str]:
-    """What a result depends on, as installed where the runner runs (its children use the same interpreter)."""
+    """What a result depends on, as installed on the worker (its rl-zoo3 child uses the same interpreter)."""
     versions = {"python": platform.python_version()}
     for package in ("sb3-ersac", "stable-baselines3", "rl-zoo3", "torch", "gymnasium", "mujoco", "box2d"):
         try:
@@ -290,33 +254,127 @@ def _duration(seconds: float) -> str:
     return f"{minutes // 60}h{minutes % 60:02d}m" if minutes >= 60 else f"{minutes}m"
 
 
-class _Lock:
-    """One runner per study folder: two would train the same runs into the same folders."""
-
-    def __init__(self, study_dir: Path):
-        self.path = study_dir / "runner.pid"
-
-    def __enter__(self) -> _Lock:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        if self.path.is_file():
-            pid = int(self.path.read_text().strip() or 0)
-            if pid and pid != os.getpid() and _alive(pid):
-                raise RuntimeError(
-                    f"Another runner (pid {pid}) is working on {self.path.parent}; stop it first, use another --study-dir,"
-                    " or delete runner.pid if no runner is running."
-                )
-        self.path.write_text(str(os.getpid()))
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.path.unlink(missing_ok=True)
+# looked up in the worker, not between fork and exec, where another thread of the worker may hold the loader's lock
+_PRCTL = ctypes.CDLL(None).prctl if sys.platform.startswith("linux") else None
 
 
 def _die_with_parent() -> None:
-    """Linux: a child gets SIGTERM when the runner dies, even by SIGKILL. An orphan would go on writing into
-    the folder that the next runner deletes and trains again."""
-    if sys.platform.startswith("linux"):
-        ctypes.CDLL(None).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    """Linux: the rl-zoo3 child is killed when its Ray worker dies, even by SIGKILL. An orphan would go on
+    training a run that Ray has already handed to another worker."""
+    if _PRCTL is not None:
+        _PRCTL(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _process_start(pid: int) -> str | None:
+    """When ``pid`` started (Linux: clock ticks since boot), to tell a live driver from a reused pid."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    # the command name (field 2) may hold spaces and parentheses: count the fields after its last ")"
+    return stat[stat.rindex(")") + 2 :].split()[19]
+
+
+LOCK_NAME = "study.lock"
+
+
+class StudyLock:
+    """One driver per study folder, also across machines that share it: two would train the same runs into the
+    same folders. The lock is a file created exclusively (``O_EXCL``) in the study folder itself, holding the
+    driver's host and pid. A lock left by a driver that died on this host is taken over; one from another
+    host is refused, since only that host can tell whether its driver still runs."""
+
+    def __init__(self, study_dir: Path):
+        self.path = Path(study_dir) / LOCK_NAME
+        self.owner = {"host": socket.gethostname(), "pid": os.getpid(), "pid_start": _process_start(os.getpid())}
+        self.owner["since"] = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+
+    def __enter__(self) -> StudyLock:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        for _ in range(3):
+            try:
+                descriptor = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            except FileExistsError:
+                holder = self._holder(self.path)
+                if not self._stale(holder):
+                    raise RuntimeError(self._refusal(holder)) from None
+                self._take_over(holder)
+                continue
+            with os.fdopen(descriptor, "w") as file:
+                json.dump(self.owner, file)
+            return self
+        raise RuntimeError(f"Could not take {self.path}: other drivers keep replacing it; start one driver at a time.")
+
+    def __exit__(self, *exc: object) -> None:
+        if self._holder(self.path) == self.owner:
+            self.path.unlink(missing_ok=True)
+
+    @staticmethod
+    def _holder(path: Path) -> dict | None:
+        """The lock's content; ``None`` if it is gone. A driver that has just created it may not have written
+        it yet: read again for a moment before calling it unreadable."""
+        for _ in range(10):
+            try:
+                return json.loads(path.read_text())
+            except FileNotFoundError:
+                return None
+            except (ValueError, OSError):
+                time.sleep(0.1)
+        return {}
+
+    def _stale(self, holder: dict | None) -> bool:
+        """A driver of this host that no longer runs (its pid is dead, or now another process's)."""
+        if holder is None:
+            return True  # removed since the create failed: try again
+        if holder.get("host") != self.owner["host"] or not isinstance(holder.get("pid"), int):
+            return False
+        pid = holder["pid"]
+        return not _alive(pid) or (holder.get("pid_start") is not None and _process_start(pid) != holder["pid_start"])
+
+    def _take_over(self, holder: dict | None) -> None:
+        """Move the stale lock aside, and put it back if it turns out to be a live driver's that replaced it."""
+        if holder is None:
+            return
+        aside = self.path.with_name(f"{LOCK_NAME}.{self.owner['pid']}")
+        try:
+            os.rename(self.path, aside)
+        except FileNotFoundError:
+            return  # another driver took it over first; its new lock is met on the next try
+        moved = self._holder(aside)
+        if moved != holder:
+            with contextlib.suppress(FileExistsError):
+                os.link(aside, self.path)
+            aside.unlink()
+            raise RuntimeError(self._refusal(moved))
+        aside.unlink()
+        print(f"taking over {self.path}: its driver, pid {holder['pid']} on this host, no longer runs", flush=True)
+
+    def _refusal(self, holder: dict | None) -> str:
+        holder = holder or {}
+        host, pid = holder.get("host"), holder.get("pid")
+        if not host or pid is None:
+            return (
+                f"{self.path} exists but names no driver: if no driver runs on {self.path.parent}, delete it and start again."
+            )
+        if host == self.owner["host"]:
+            return (
+                f"Another driver (pid {pid} on this host, since {holder.get('since')}) is running the study in"
+                f" {self.path.parent}: wait for it or stop it, or use another --study-dir."
+            )
+        return (
+            f"Another driver (pid {pid} on host {host}, since {holder.get('since')}) holds {self.path}: wait for it or"
+            f" stop it, or use another --study-dir; if no driver runs on {host} any more, delete {self.path}."
+        )
 
 
 RUN_SETTINGS = ("n_timesteps", "eval_freq", "eval_episodes", "bias_freq")
@@ -357,122 +415,285 @@ def check_same_settings(spec: RunSpec, study_dir: Path, extra_params: Sequence[s
     return f"note: {spec.label} was evaluated on {evaluated_on} env(s), not {spec.eval_envs}; kept (the same training)"
 
 
-def _alive(pid: int) -> bool:
+class RunKilled(RuntimeError):
+    """The rl-zoo3 child died by a signal (the OOM killer, a stopped machine): not the run's fault, so Ray
+    trains it again from scratch, as it does when the worker itself dies."""
+
+
+# Attempts after the first that Ray gives a run whose worker or rl-zoo3 child was killed.
+RETRIES = 3
+
+
+@contextlib.contextmanager
+def _scratch_folder() -> Iterator[Path]:
+    """A fresh folder for one attempt at a run on this machine, removed afterwards. The folders of workers
+    that were killed (their pid is in the name) are removed by the next attempt."""
+    root = Path(tempfile.gettempdir(), f"sb3-ersac-study-{getattr(os, 'getuid', lambda: 'user')()}")
+    root.mkdir(exist_ok=True)
+    for old in root.iterdir():
+        pid = old.name.split("-", 1)[0]
+        if pid.isdigit() and not _alive(int(pid)):
+            shutil.rmtree(old, ignore_errors=True)
+    folder = Path(tempfile.mkdtemp(prefix=f"{os.getpid()}-", dir=root))
     try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
+        yield folder
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+def _is_model(path: Path) -> bool:
+    """rl-zoo3's models and what loading them needs (``<env>.zip``, ``best_model.zip``, ``vecnormalize.pkl``)."""
+    return path.suffix in (".zip", ".pkl")
+
+
+def _run_files(folder: Path, models: bool) -> dict[str, bytes]:
+    return {
+        path.relative_to(folder).as_posix(): path.read_bytes()
+        for path in sorted(folder.rglob("*"))
+        if path.is_file() and (models or not _is_model(path))
+    }
+
+
+def _final_performance(run: Run, n_timesteps: int) -> float:
+    """The report's final performance of a run (:attr:`StudyRun.final`), for the progress line."""
+    study_run = StudyRun(
+        path=run.path, variant="", algo=run.algo, env=run.env, seed=0, n_timesteps=n_timesteps, eta=None,
+        reward_scale=None, info={}, evaluations=run,
+    )  # fmt: skip
+    return study_run.final
+
+
+def _train(
+    spec: RunSpec, extra_params: Sequence[str], control_scale: float | None, models: bool
+) -> tuple[dict[str, Any], float | None]:
+    """One run on a Ray worker: rl-zoo3 in a scratch folder; returns ``(result, reward_scale)``.
+
+    ``result`` holds the run's files and, if it trained to the end, its ``run.json`` record (``info``) and
+    final performance, else the ``error``. ``reward_scale`` is a separate return so that the control run that
+    waits for it does not receive this run's files. Raises :class:`RunKilled` for Ray to retry the run."""
+    source = spec.source()
+    if source is not None and control_scale is None:
+        return {"error": f"{source.label} failed or logged no reward scale, so this run cannot be set up"}, None
+    environment = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    with _scratch_folder() as folder:
+        command = train_command(spec, folder, extra_params, control_scale)
+        code = _code_version()  # the code as the child imports it, not as it may be by the time the run ends
+        started = time.time()
+        with open(folder / "train.log", "w") as log:
+            # `python -m` puts the working directory first on sys.path: run from the code root, so the
+            # child trains with the sb3_ersac this worker imported (and run.json names it).
+            returncode = subprocess.run(
+                command, env=environment, cwd=CODE_ROOT, stdout=log, stderr=subprocess.STDOUT, preexec_fn=_die_with_parent
+            ).returncode
+        wall = time.time() - started
+        if returncode < 0:
+            raise RunKilled(f"rl-zoo3 training {spec.label} on {socket.gethostname()} was killed by signal {-returncode}.")
+        files = _run_files(folder, models)
+        if returncode != 0:
+            return {"error": f"rl-zoo3 exited with {returncode}", "files": files}, None
+        evaluations = find_runs(folder, spec.algo, spec.env, finished_only=True)
+        if not evaluations:
+            return {"error": "rl-zoo3 exited cleanly but left no final model and evaluations", "files": files}, None
+        scale = mean_reward_scale(folder / "progress.csv", spec.algo) if spec.algo in EXPANDED else None
+        info = {
+            "variant": spec.variant,
+            "algo": spec.algo,
+            "env": spec.env,
+            "seed": spec.seed,
+            "n_timesteps": spec.n_timesteps,
+            "eval_freq": spec.eval_freq,
+            "eval_episodes": spec.eval_episodes,
+            "bias_freq": spec.bias_freq,
+            "eval_envs": spec.eval_envs,
+            "eta": spec.eta,
+            "reward_scale": scale,
+            "control_scale": control_scale,
+            "best_mean_reward": evaluations[-1].best_mean_reward,
+            "wall_s": round(wall, 1),
+            "finished": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+            "host": socket.gethostname(),
+            "machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.platform()}",
+            "versions": _versions(),
+            "code": code,
+            # as it ran on the worker, into its scratch folder
+            "command": command,
+        }
+        final = _final_performance(evaluations[-1], spec.n_timesteps)
+        return {"info": info, "files": files, "final": final}, scale
+
+
+def _write_atomically(path: Path, data: bytes) -> None:
+    """Whole or not at all, on disk before the next file (``run.json`` last) even if the machine stops."""
+    temporary = path.with_name(path.name + ".tmp")
+    with open(temporary, "wb") as file:
+        file.write(data)
+        file.flush()
+        os.fsync(file.fileno())
+    os.replace(temporary, path)
+
+
+def _write_run(spec: RunSpec, study_dir: Path, result: dict[str, Any]) -> None:
+    """The run's files into its folder, then, for a run that trained to the end, its ``run.json``."""
+    folder = spec.folder(study_dir)
+    if folder.exists():
+        shutil.rmtree(folder)
+    for name, data in result.get("files", {}).items():
+        path = folder / name
+        path.parent.mkdir(parents=True, exist_ok=True)
+        _write_atomically(path, data)
+    if "info" in result:
+        folder.mkdir(parents=True, exist_ok=True)
+        _write_atomically(folder / "run.json", (json.dumps(result["info"], indent=2) + "\n").encode())
+
+
+def _connect(address: str | None, workers: int) -> tuple[Any, bool]:
+    """Ray, and whether this call started it: a local Ray of ``workers`` CPUs, or the cluster at ``address``
+    (``auto``, ``host:port``, ``ray://host:port``); a Ray that the caller has already set up is used as is."""
+    try:
+        import ray
+    except ImportError:
+        raise RuntimeError("The study runner needs Ray: pip install 'sb3-ersac[study]'.") from None
+    if ray.is_initialized():
+        return ray, False
+    # quiet: the runs' output goes to their train.log; Ray's own warnings still show
+    quiet: dict[str, Any] = {"log_to_driver": False, "logging_level": logging.WARNING}
+    if address is None:
+        # "local": never join some other Ray that happens to run on this machine (ray.init's default)
+        ray.init(address="local", num_cpus=workers, include_dashboard=False, **quiet)
+    else:
+        ray.init(address=address, **quiet)
+    return ray, True
 
 
 @dataclass
-class _Child:
-    """A training run in progress: its process, and what its ``run.json`` will record."""
+class _Grid:
+    """The runs one :func:`run_study` call hands to Ray, and what they cost so far."""
 
-    process: subprocess.Popen
-    started: float
-    command: list[str]
-    code: dict[str, str | bool | None]  # the code as the child imports it (_code_version at its start)
-    control_scale: float | None
+    total: int
+    cpus: int
+    pending: dict[Any, RunSpec]  # the ObjectRef of each run's result -> the run
+    failed: list[RunSpec]
+    walls: dict[str, list[float]]
+
+    def done(self) -> int:
+        return self.total - len(self.pending) - len(self.failed)
+
+    def running(self) -> int:
+        """The runs Ray may be training now: those not waiting for another run, at most one per CPU."""
+        waiting = set(self.pending.values())
+        ready = [spec for spec in waiting if spec.source() not in waiting]
+        return min(len(ready), self.cpus)
+
+    def estimate(self) -> str:
+        """Time left: each run to go costs the mean wall time of its variant so far (of all runs if new)."""
+        every = [wall for values in self.walls.values() for wall in values]
+        if not every:
+            return "time left unknown"
+        mean_all = sum(every) / len(every)
+
+        def cost(spec: RunSpec) -> float:
+            values = self.walls.get(spec.variant)
+            return sum(values) / len(values) if values else mean_all
+
+        # the running runs are half-way on average
+        left = sum(cost(spec) for spec in self.pending.values()) - mean_all / 2 * self.running()
+        return f"about {_duration(max(left, 0.0) / self.cpus)} left"
 
 
-class _Scheduler:
-    """The state of one :func:`run_study` call: what is left, what runs, what failed, what runs cost so far."""
+def _submit(ray: Any, todo: Sequence[RunSpec], study_dir: Path, extra_params: Sequence[str], models: bool) -> dict:
+    """One Ray task per run; a control run's task takes its ERSAC task's reward scale as an argument (or the
+    recorded one, if that run finished earlier), so Ray starts it once that run has finished."""
+    task = ray.remote(_train).options(num_cpus=1, num_returns=2, max_retries=RETRIES, retry_exceptions=[RunKilled])
+    refs: dict[RunSpec, Any] = {}
 
-    def __init__(self, specs: Sequence[RunSpec], study_dir: Path, workers: int, extra_params: Sequence[str]):
-        self.study_dir = study_dir
-        self.workers = workers
-        self.extra_params = extra_params
-        self.environment = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-        self.total = len(specs)
-        self.todo = [spec for spec in specs if not is_finished(spec, study_dir)]
-        self.running: dict[RunSpec, _Child] = {}
-        self.failed: list[RunSpec] = []
-        self.walls: dict[str, list[float]] = {}
+    def submit(spec: RunSpec) -> None:
+        source = spec.source()
+        scale: Any = None
+        if source is not None:
+            if source in todo:
+                if source not in refs:
+                    submit(source)
+                scale = refs[source][1]
+            elif is_finished(source, study_dir):
+                scale = read_run_info(source, study_dir)["reward_scale"]
+        refs[spec] = task.remote(spec, list(extra_params), scale, models)
 
-    def drop_orphans(self) -> None:
-        """A control run whose ERSAC run failed cannot start: it fails too."""
-        for spec in list(self.todo):
-            source = spec.source()
-            if source is not None and source in self.failed:
-                print(f"cannot start {spec.label}: {source.label} failed", flush=True)
-                self.todo.remove(spec)
-                self.failed.append(spec)
+    for spec in todo:
+        if spec not in refs:
+            submit(spec)
+    return {result: spec for spec, (result, _) in refs.items()}
 
-    def ready(self) -> list[RunSpec]:
-        """The runs to start now: not waiting for their ERSAC run, as many as there are free workers."""
 
-        def blocked(spec: RunSpec) -> bool:
-            source = spec.source()
-            return source is not None and not is_finished(source, self.study_dir)
+def _record(ray: Any, grid: _Grid, spec: RunSpec, ref: Any, study_dir: Path) -> None:
+    """Write a finished task's run into the study and print its line."""
+    try:
+        result = ray.get(ref)
+    except ray.exceptions.RayError as error:  # killed more often than RETRIES, or its ERSAC run's task was
+        source = spec.source()
+        reason = f"{source.label} failed" if source in grid.failed else str(error).strip().splitlines()[-1]
+        print(f"FAILED {spec.label}: {reason}", flush=True)
+        grid.failed.append(spec)
+        return
+    _write_run(spec, study_dir, result)
+    if "error" in result:
+        log = spec.folder(study_dir) / "train.log"
+        print(f"FAILED {spec.label}: {result['error']}" + (f"; see {log}" if log.is_file() else ""), flush=True)
+        grid.failed.append(spec)
+        return
+    wall = result["info"]["wall_s"]
+    grid.walls.setdefault(spec.variant, []).append(wall)
+    print(
+        f"[{grid.done()}/{grid.total}] {spec.label}: final reward {result['final']:.1f} in {_duration(wall)}"
+        f" on {result['info']['host']}; {grid.running()} running, {len(grid.pending) - grid.running()} left,"
+        f" {grid.estimate()}",
+        flush=True,
+    )
 
-        return [spec for spec in self.todo if not blocked(spec)][: max(self.workers - len(self.running), 0)]
 
-    def start(self, spec: RunSpec) -> None:
-        """Start ``spec`` in a fresh folder (a half-finished one is deleted); a run that cannot be set up fails."""
-        self.todo.remove(spec)
-        folder = spec.folder(self.study_dir)
-        if folder.exists():
+def _prepare(specs: Sequence[RunSpec], study_dir: Path, extra_params: Sequence[str]) -> list[RunSpec]:
+    """The runs left to train. A finished run trained with other settings is refused (``ValueError``); the
+    folder of a run stopped half-way is deleted."""
+    todo = [spec for spec in specs if not is_finished(spec, study_dir)]
+    for spec in specs:
+        if spec not in todo:
+            note = check_same_settings(spec, study_dir, extra_params)
+            if note:
+                print(note, flush=True)
+    for spec in todo:
+        if spec.folder(study_dir).exists():
             print(f"redoing {spec.label}: its folder has no run.json (stopped half-way)", flush=True)
-            shutil.rmtree(folder)
-        folder.mkdir(parents=True)
-        try:
-            control_scale = _control_scale(spec, self.study_dir)
-            command = train_command(spec, self.study_dir, self.extra_params, control_scale)
-        except RuntimeError as error:
-            print(f"cannot start {spec.label}: {error}", flush=True)
-            self.failed.append(spec)
-            return
-        log = open(folder / "train.log", "w")
-        # `python -m` puts the working directory first on sys.path: run from the code root, so
-        # every child trains with the sb3_ersac this runner imported (and run.json names it).
-        process = subprocess.Popen(
-            command,
-            env=self.environment,
-            cwd=CODE_ROOT,
-            stdout=log,
-            stderr=subprocess.STDOUT,
-            preexec_fn=_die_with_parent,
-        )
-        log.close()
-        # the code as the child imports it, not as it may be by the time the run ends
-        self.running[spec] = _Child(process, time.time(), command, _code_version(), control_scale)
-        print(f"started {spec.label} ({spec.n_timesteps} steps)", flush=True)
+            shutil.rmtree(spec.folder(study_dir))
+    finished = len(specs) - len(todo)
+    print(f"study {study_dir}: {len(specs)} runs, {finished} already finished, {len(todo)} to train", flush=True)
+    return todo
 
-    def collect(self) -> None:
-        """Record every child that has exited: ``run.json`` for a clean exit, a failure otherwise."""
-        for spec, child in list(self.running.items()):
-            if child.process.poll() is None:
-                continue
-            del self.running[spec]
-            wall = time.time() - child.started
-            if child.process.returncode != 0:
-                log = spec.folder(self.study_dir) / "train.log"
-                print(f"FAILED {spec.label} (exit {child.process.returncode}); see {log}", flush=True)
-                self.failed.append(spec)
-                continue
-            try:
-                info = _write_run_info(spec, self.study_dir, child.command, child.code, wall, child.control_scale)
-            except RuntimeError as error:
-                print(f"FAILED {spec.label}: {error}", flush=True)
-                self.failed.append(spec)
-                continue
-            self.walls.setdefault(spec.variant, []).append(wall)
-            done = self.total - len(self.todo) - len(self.running) - len(self.failed)
-            print(
-                f"[{done}/{self.total}] finished {spec.label} in {_duration(wall)}: best mean eval reward "
-                f"{info['best_mean_reward']:.1f}; {_estimate(self.todo, self.running, self.walls, self.workers)}",
-                flush=True,
-            )
 
-    def stop(self) -> None:
-        """Terminate the running children and wait for them; their folders stay unfinished."""
-        for child in self.running.values():
-            child.process.terminate()
-        for child in self.running.values():
-            child.process.wait()
+def _train_on_ray(
+    ray: Any, grid: _Grid, todo: Sequence[RunSpec], study_dir: Path, extra_params: Sequence[str], models: bool
+) -> None:
+    """Hand ``todo`` to Ray and write each run as it finishes. SIGTERM, like SIGINT, stops the driver with a
+    ``KeyboardInterrupt``; the runs still pending are then cancelled, and nothing of them is written."""
+    received: list[int] = []
+
+    def stop(signum: int, frame: object) -> None:
+        received.append(signum)
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, stop)
+    try:
+        grid.pending = _submit(ray, todo, study_dir, extra_params, models)
+        while grid.pending:
+            (ref,), _ = ray.wait(list(grid.pending), num_returns=1)
+            _record(ray, grid, grid.pending.pop(ref), ref, study_dir)
+    except KeyboardInterrupt:
+        # Ray turns an interrupt inside its calls into a bare KeyboardInterrupt: the reason is said here
+        by = f" by signal {received[0]}" if received else ""
+        raise KeyboardInterrupt(f"stopped{by}; unfinished runs will be redone next time") from None
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        for ref in grid.pending:
+            with contextlib.suppress(Exception):
+                ray.cancel(ref, force=True)
 
 
 def run_study(
@@ -480,62 +701,29 @@ def run_study(
     study_dir: str | os.PathLike,
     workers: int | None = None,
     extra_params: Sequence[str] = (),
-    poll_s: float = 2.0,
+    address: str | None = None,
+    models: bool = False,
 ) -> list[RunSpec]:
-    """Train every spec that has no ``run.json`` yet, ``workers`` at a time; return the runs that failed.
+    """Train on Ray every spec that has no ``run.json`` yet; return the runs that failed.
 
-    Half-finished folders are deleted first. On SIGINT/SIGTERM the running children are stopped and their
-    folders left unfinished, to be redone by the next call."""
-    # Absolute, because the children run from the code root (below).
+    ``address`` ``None`` starts a local Ray with ``workers`` CPUs (default: the CPU count); otherwise it joins
+    that cluster. ``models``: also bring back rl-zoo3's models. Half-finished folders are deleted first.
+    On SIGINT/SIGTERM the runs in progress are cancelled and nothing of them is written."""
     study_dir = Path(study_dir).resolve()
-    workers = workers or os.cpu_count() or 1
-    with _Lock(study_dir):
-        scheduler = _Scheduler(specs, study_dir, workers, extra_params)
-        for spec in specs:
-            if spec not in scheduler.todo:
-                note = check_same_settings(spec, study_dir, extra_params)
-                if note:
-                    print(note, flush=True)
-        print(
-            f"study {study_dir}: {len(specs)} runs, {len(specs) - len(scheduler.todo)} already finished, "
-            f"{len(scheduler.todo)} to train, {workers} workers",
-            flush=True,
-        )
-
-        def stop(signum, frame):
-            scheduler.stop()
-            raise KeyboardInterrupt(f"stopped by signal {signum}; unfinished runs will be redone next time")
-
-        previous = signal.signal(signal.SIGTERM, stop)
+    with StudyLock(study_dir):
+        todo = _prepare(specs, study_dir, extra_params)
+        if not todo:
+            return []
+        ray, started = _connect(address, workers or os.cpu_count() or 1)
         try:
-            while scheduler.todo or scheduler.running:
-                scheduler.drop_orphans()
-                for spec in scheduler.ready():
-                    scheduler.start(spec)
-                scheduler.collect()
-                if scheduler.running:
-                    time.sleep(poll_s)
+            grid = _Grid(len(specs), max(int(ray.cluster_resources().get("CPU", 1)), 1), {}, [], {})
+            where = f"the Ray cluster at {address}" if address else "a local Ray"
+            print(f"training {len(todo)} runs on {where} of {grid.cpus} CPUs, one run per CPU", flush=True)
+            _train_on_ray(ray, grid, todo, study_dir, extra_params, models)
         finally:
-            signal.signal(signal.SIGTERM, previous)
-            for child in scheduler.running.values():
-                child.process.terminate()
-                child.process.wait()
-    return scheduler.failed
-
-
-def _estimate(todo: Sequence[RunSpec], running: dict[RunSpec, _Child], walls: dict[str, list[float]], workers: int) -> str:
-    """Time left: each remaining run costs the mean wall time of its variant so far (of all runs if new)."""
-    every = [wall for values in walls.values() for wall in values]
-    if not every:
-        return "time left unknown"
-    mean_all = sum(every) / len(every)
-
-    def cost(spec: RunSpec) -> float:
-        values = walls.get(spec.variant)
-        return sum(values) / len(values) if values else mean_all
-
-    left = sum(cost(spec) for spec in todo) + sum(cost(spec) / 2 for spec in running)
-    return f"about {_duration(left / workers)} left for {len(todo) + len(running)} runs"
+            if started:
+                ray.shutdown()
+    return grid.failed
 
 
 def missing(specs: Sequence[RunSpec], study_dir: str | os.PathLike) -> list[RunSpec]:
