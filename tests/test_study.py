@@ -221,9 +221,10 @@ def test_an_empty_or_reversed_seed_range_is_an_error(tmp_path, capsys):
             parse_seeds([bad])
     with pytest.raises(ValueError, match=r"^--seeds names no seed"):
         parse_seeds([])
-    for command in ("run", "status"):
+    grid = ["--algos", "sac", "--envs", "Pendulum-v1", "--seeds", "3-1", "--study-dir", str(tmp_path)]
+    for command in (["run", *grid], ["status", *grid], ["report", "--seeds", "3-1", "--study-dir", str(tmp_path)]):
         with pytest.raises(SystemExit) as stopped:
-            main([command, "--algos", "sac", "--envs", "Pendulum-v1", "--seeds", "3-1", "--study-dir", str(tmp_path)])
+            main(command)
         assert stopped.value.code == 2
         last = capsys.readouterr().err.strip().splitlines()[-1]
         assert last.endswith("error: --seeds 3-1 is an empty range: put the lower seed first, as in 1-3."), last
