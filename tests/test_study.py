@@ -231,6 +231,19 @@ def test_an_empty_or_reversed_seed_range_is_an_error(tmp_path, capsys):
     assert not list(tmp_path.iterdir())
 
 
+def test_workers_are_a_positive_count_of_a_local_ray(tmp_path, capsys):
+    grid = ["run", "--algos", "sac", "--envs", "Pendulum-v1", "--seeds", "0", "--study-dir", str(tmp_path)]
+    for extra, refusal in (
+        (["--workers", "0"], "--workers takes the number of CPUs of the local Ray, at least 1, got 0."),
+        (["--workers", "2", "--address", "auto"], "--workers sets the CPUs of a local Ray; a cluster's are its nodes'"),
+    ):
+        with pytest.raises(SystemExit) as stopped:
+            main([*grid, *extra])
+        assert stopped.value.code == 2
+        assert refusal in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())
+
+
 def _lock_file(study: Path, **holder) -> None:
     study.mkdir(parents=True, exist_ok=True)
     (study / LOCK_NAME).write_text(json.dumps(holder))

@@ -41,7 +41,10 @@ def _add_grid_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _specs(parser: argparse.ArgumentParser, args: argparse.Namespace) -> list[RunSpec]:
     """The grid of ``run`` and ``status``, or argparse's usage error (exit status 2) for arguments it refuses."""
-    if getattr(args, "address", None) is not None and args.workers is not None:
+    workers = getattr(args, "workers", None)
+    if workers is not None and workers < 1:
+        parser.error(f"--workers takes the number of CPUs of the local Ray, at least 1, got {workers}.")
+    if workers is not None and args.address is not None:
         parser.error("--workers sets the CPUs of a local Ray; a cluster's are its nodes' (ray start --num-cpus).")
     variants = list(dict.fromkeys([*args.algos, *(eta_variant(eta) for eta in args.etas)]))
     try:
