@@ -1,6 +1,9 @@
 """The one build step that pyproject.toml cannot express: installing ``sb3_ersac_zoo.pth``.
 
-All metadata, the package data (``sb3_ersac/hyperparams/*.yml``) and the version live in pyproject.toml.
+All metadata, the package data and the version live in pyproject.toml. The rl-zoo3 configs are edited in the
+top-level ``hyperparams/``, as in rl-zoo3's repository; ``sb3_ersac/hyperparams`` is a symbolic link to it, so a
+checkout, an editable install and the wheel (which holds copies of the files) all find them at
+``sb3_ersac/hyperparams/<algo>.yml``.
 This file stays for one reason. rl-zoo3 has no plugin mechanism, so the literal ``python -m rl_zoo3.train
 --algo ersac`` works only if ``sb3_ersac_zoo.pth`` sits at the root of site-packages: one line that runs
 ``_sb3_ersac_zoo_hook.install()`` (stdlib only) at interpreter start-up. setuptools' pyproject

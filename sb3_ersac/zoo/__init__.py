@@ -89,7 +89,8 @@ EXPERIMENT_MANAGER_ARGUMENTS = (
 
 def hyperparams_dir() -> Path:
     """Folder of the packaged YAML configs (``ersac.yml``, ``sac.yml``, ``td3.yml``, ``ddpg.yml``, ``emac.yml``):
-    ``sb3_ersac/hyperparams/``, package data of a wheel and the one copy to edit in a checkout."""
+    ``sb3_ersac/hyperparams/``, package data of a wheel; in a checkout a link to the top-level ``hyperparams/``,
+    where they are edited."""
     folder = Path(__file__).resolve().parent.parent / "hyperparams"
     if not (folder / "ersac.yml").is_file():
         raise FileNotFoundError(f"sb3-ersac's hyperparams folder {folder} has no ersac.yml: reinstall sb3-ersac.")
