@@ -22,9 +22,9 @@ CRITIC_BIAS_HEADER += ["bias/reward_factor"]
 def write_run(
     root, variant, algo, env, seed, results, eta=None, bias=None, finished=True, critic_bias=None, timesteps=TIMESTEPS
 ):
-    """One run dir; ``bias``: values of bias/mean at TIMESTEPS (rows in between have empty bias cells), as the
-    callback logged them before 2026-12-16; None for a progress.csv without bias columns. ``critic_bias``: rows
-    ``(mean, redq, redq_std, task_units, factor)`` per measurement as the callback logs them now."""
+    """One run dir; ``bias``: values of bias/mean at TIMESTEPS (rows in between have empty bias cells), as an
+    older callback logged them, against the task's return only; None for a progress.csv without bias columns.
+    ``critic_bias``: rows ``(mean, redq, redq_std, task_units, factor)`` per measurement as the callback logs them."""
     run_dir = root / "runs" / variant / env / f"seed{seed}"
     eval_dir = run_dir / algo / f"{env}_1"
     eval_dir.mkdir(parents=True)
@@ -134,6 +134,12 @@ def test_load_study_ignores_the_run_without_run_json(study):
     assert not any(run.path.name == "seed3" for run in runs)
 
 
+def cell(mean: float, std: float) -> str:
+    """A table cell as the report writes it: one decimal, none from a std of 10 up."""
+    decimals = 0 if std >= 10 else 1
+    return f"{mean:.{decimals}f} ± {std:.{decimals}f}"
+
+
 def test_table_numbers_equal_numpy_on_the_npz_files(study):
     _, out, _, results = study
     rows = read_csv(out / "table.csv")
@@ -152,18 +158,39 @@ def test_table_numbers_equal_numpy_on_the_npz_files(study):
         np.testing.assert_allclose(
             [float(row["curve_mean"]), float(row["curve_std"])], [curve_means.mean(), curve_means.std(ddof=1)]
         )
-        assert f"{scores.mean():.1f} ± {scores.std(ddof=1):.1f} ({len(seeds)} seeds, 2k steps)" in table
+        assert f" {cell(scores.mean(), scores.std(ddof=1))} |" in table
         # final performance: the mean over the last 10 evaluations of each run, then over seeds
         finals = np.array([final_of(results[row["env"], row["variant"], seed]) for seed in seeds])
         np.testing.assert_allclose([float(row["final_mean"]), float(row["final_std"])], [finals.mean(), finals.std(ddof=1)])
-        assert f"{finals.mean():.1f} ± {finals.std(ddof=1):.1f} ({len(seeds)} seeds, 2k steps)" in final
-    assert table.splitlines()[0] == "| Task | ersac | sac-rscale |"
+        assert f" {cell(finals.mean(), finals.std(ddof=1))} |" in final
+    # the seeds in the heading, the steps in their own column, not in every cell
+    assert table.splitlines()[0] == "| Task | steps | ersac (n=3) | sac-rscale (n=2) |"
+    assert all(line.split(" | ")[1] == "2k" for line in final.splitlines()[2:])
 
 
 def test_format_table_marks_missing_cells_and_step_ranges():
     rows = [{"env": "A-v0", "variant": "ersac", "n_seeds": 1, "n_timesteps": "20000-1000000", "mean": -1.25, "std": 0.0}]
     last_line = report.format_table(rows, ["ersac", "sac"]).strip().splitlines()[-1]
-    assert last_line == "| A-v0 | -1.2 (1 seed, 20k-1M steps) | – |"  # no spread claimed from one seed
+    assert last_line == "| A-v0 | 20k-1M | -1.2 | – |"  # no spread claimed from one seed
+
+
+def test_a_cell_has_the_decimals_its_spread_supports():
+    def row(env, mean, std):
+        return {"env": env, "variant": "sac", "n_seeds": 5, "n_timesteps": "1000", "mean": mean, "std": std}
+
+    rows = [row("A-v0", 2372.46, 1665.54), row("B-v0", 980.04, 40.6), row("C-v0", -35.44, 1.23), row("D-v0", 1000.0, 0.0)]
+    rows += [row("E-v0", -34.23, 0.91), row("F-v0", 88.8, 9.96)]
+    cells = [line.strip("| ").split(" | ")[2] for line in report.format_table(rows, ["sac"]).splitlines()[2:]]
+    assert cells == ["2372 ± 1666", "980 ± 41", "-35.4 ± 1.2", "1000 ± 0", "-34.2 ± 0.9", "88.8 ± 10.0"]
+
+
+def test_a_cell_with_another_number_of_seeds_than_its_column_says_its_own():
+    def row(env, n_seeds):
+        return {"env": env, "variant": "emac", "n_seeds": n_seeds, "n_timesteps": "1000", "mean": 1.0, "std": 0.5}
+
+    lines = report.format_table([row("A-v0", 3), row("B-v0", 5), row("C-v0", 3)], ["emac"]).splitlines()
+    assert lines[0] == "| Task | steps | emac (n=3) |"
+    assert lines[2:] == ["| A-v0 | 1k | 1.0 ± 0.5 |", "| B-v0 | 1k | 1.0 ± 0.5 (n=5) |", "| C-v0 | 1k | 1.0 ± 0.5 |"]
 
 
 def test_curves_are_mean_and_std_over_seeds(study):
@@ -175,10 +202,23 @@ def test_curves_are_mean_and_std_over_seeds(study):
         np.testing.assert_allclose([float(row["mean"]) for row in rows], curves.mean(axis=0))
         np.testing.assert_allclose([float(row["std"]) for row in rows], curves.std(axis=0, ddof=1))
         assert {row["n_seeds"] for row in rows} == {"3"}
+        # The 95% bootstrap band of the mean of 3 seeds is their range: the resample that draws the lowest (or
+        # highest) seed three times has probability 1/27, more than the 2.5% in each tail.
+        np.testing.assert_allclose([float(row["ci_low"]) for row in rows], curves.min(axis=0))
+        np.testing.assert_allclose([float(row["ci_high"]) for row in rows], curves.max(axis=0))
+
+
+def test_the_bootstrap_band_of_many_seeds_is_near_the_normal_interval_of_the_mean():
+    values = np.random.default_rng(3).normal(0.0, 1.0, size=(400, 2))
+    low, high = report.bootstrap_band(values, reps=4000, seed=1)
+    half_width = 1.96 * values.std(axis=0, ddof=1) / np.sqrt(len(values))
+    np.testing.assert_allclose(low, values.mean(axis=0) - half_width, atol=0.1 * half_width.max())
+    np.testing.assert_allclose(high, values.mean(axis=0) + half_width, atol=0.1 * half_width.max())
+    assert report.bootstrap_band(values[:1])[0].tolist() == values[0].tolist()  # one seed: the curve itself
 
 
 def test_qbias_of_an_older_log_is_in_task_units_only(study):
-    """The fixture's logs are of the callback before 2026-12-16: an ERSAC critic (eta 0.1) was measured against the
+    """The fixture's logs are of the older callback: an ERSAC critic (eta 0.1) was measured against the
     task's return, so only its task-units bias, q_mean / factor - mc_return_mean, can be read."""
     root, out, _, _ = study
     rows = read_csv(out / "qbias.csv")
@@ -199,8 +239,8 @@ def test_qbias_of_an_older_log_is_in_task_units_only(study):
     assert {row["n_redq"] for row in pendulum} == {"0"}
     final = (out / "qbias_final_task.md").read_text().splitlines()
     last = biases[:, -1]
-    assert final[0] == "| Task | ersac | sac-rscale |"
-    assert f"| Pendulum-v1 | {last.mean():+.1f} ± {last.std(ddof=1):.1f} (3 seeds, at 2k) | – |" in final
+    assert final[0] == "| Task | at step | ersac (n=3) | sac-rscale |"
+    assert f"| Pendulum-v1 | 2k | {last.mean():+.1f} ± {last.std(ddof=1):.1f} | – |" in final
     # nothing in the critic's units: an empty table
     assert (out / "qbias_final.md").read_text().splitlines()[2:] == []
 
@@ -369,8 +409,9 @@ def test_qbias_in_the_critic_units_of_todays_log(paper_study):
         assert float(row["redq_state_std_mean"]) == pytest.approx(logs[:, -1, 2].mean())
         assert float(row["task_units_mean"]) == pytest.approx(logs[:, -1, 3].mean())
     last = np.stack([biases["Hopper-v5", "ersac", seed] for seed in range(4)])[:, -1]
-    cell = f"{last[:, 1].mean():+.3f} ± {last[:, 1].std(ddof=1):.3f} [{last[:, 2].mean():.2f}] (4 seeds, at 2k)"
-    assert f"| Hopper-v5 | {cell} |" in (out / "qbias_final.md").read_text()
+    cell = f"{last[:, 1].mean():+.3f} ± {last[:, 1].std(ddof=1):.3f} [{last[:, 2].mean():.2f}]"
+    table = (out / "qbias_final.md").read_text()
+    assert f"| Hopper-v5 | 2k | {cell} |" in table and table.startswith("| Task | at step | ersac (n=4) | sac (n=3) |")
 
 
 def test_no_aggregate_from_one_shared_seed(tmp_path):

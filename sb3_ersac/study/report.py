@@ -245,6 +245,15 @@ def _spread(std: float, n_seeds: int, spec: str = ".1f") -> str:
     return f" ± {std:{spec}}" if n_seeds > 1 else ""
 
 
+def _decimals(mean: float, std: float, n_seeds: int) -> int:
+    """Decimals of a ``mean ± std`` cell: as many as give the std two significant digits, at most one (none
+    from a std of 10 up, where a tenth is far inside the spread). Where there is no spread to go by (one seed,
+    or seeds that all score the same), none from a mean of 100 up, else one."""
+    if n_seeds < 2 or not np.isfinite(std) or std <= 0:
+        return 0 if abs(mean) >= 100 else 1
+    return int(min(1, max(0, 1 - np.floor(np.log10(std)))))
+
+
 def _task_grid(
     cells: dict[tuple[str, object], dict],
     columns: list,
@@ -263,19 +272,70 @@ def _task_grid(
     return "\n".join(lines) + "\n"
 
 
+def _usual_count(counts: list[int]) -> int:
+    """The number of seeds most cells of a column have (the larger on a tie): the one its heading states."""
+    return max(set(counts), key=lambda n: (counts.count(n), n))
+
+
+def _steps_range(steps: list[int]) -> str:
+    """``100k``, or ``20k-1M`` where the cells of a row differ."""
+    low, high = min(steps), max(steps)
+    return _short_steps(low) if low == high else f"{_short_steps(low)}-{_short_steps(high)}"
+
+
+def _compact_grid(
+    cells: dict[tuple[str, str], dict],
+    columns: list[str],
+    text: Callable[[dict], str],
+    n_of: Callable[[dict], int],
+    steps_of: Callable[[dict], list[int]],
+    steps_heading: str = "steps",
+) -> str:
+    """Markdown with one row per task and one column per variant, the number of seeds in the column's heading
+    rather than in every cell, and the task's steps in a column of their own; ``–`` where a cell is absent.
+
+    A column's heading states the number of seeds most of its cells have; a cell with another number says its
+    own, ``(n=3)``. ``text`` writes a cell's value, ``n_of`` its seeds, ``steps_of`` its steps."""
+    usual = {}
+    for column in columns:
+        counts = [n_of(cell) for (_, name), cell in cells.items() if name == column]
+        if counts:
+            usual[column] = _usual_count(counts)
+    headings = [f"{column} (n={usual[column]})" if column in usual else column for column in columns]
+    lines = ["| Task | " + steps_heading + " | " + " | ".join(headings) + " |", "|---" * (len(columns) + 2) + "|"]
+    for env in sorted({env for env, _ in cells}):
+        in_row = [cells[env, column] for column in columns if (env, column) in cells]
+        line = [env, _steps_range([step for cell in in_row for step in steps_of(cell)])]
+        for column in columns:
+            if (env, column) not in cells:
+                line.append("–")
+                continue
+            cell = cells[env, column]
+            own = "" if n_of(cell) == usual[column] else f" (n={n_of(cell)})"
+            line.append(text(cell) + own)
+        lines.append("| " + " | ".join(line) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def format_table(rows: list[dict], variants: list[str], statistic: str = "") -> str:
-    """Markdown of :func:`table_rows`: one row per task, one column per variant, ``–`` where no run finished
-    (``statistic`` ``"final_"``: the final performance, the headline).
+    """Markdown of :func:`table_rows`: one row per task with its steps, one column per variant headed by its
+    number of seeds, mean ± sample std over seeds to the decimals the std supports (:func:`_decimals`), ``–`` where
+    no run finished (``statistic`` ``"final_"``: the final performance, the headline).
 
     ``statistic``: ``""`` for the best mean evaluation reward, ``"curve_"`` for the mean over the curve."""
 
     def text(row: dict) -> str:
-        steps = "-".join(_short_steps(int(n)) for n in row["n_timesteps"].split("-"))
-        seeds = _count(row["n_seeds"], "seed")
-        spread = _spread(row[statistic + "std"], row["n_seeds"])
-        return f"{row[statistic + 'mean']:.1f}{spread} ({seeds}, {steps} steps)"
+        mean, std, n = row[statistic + "mean"], row[statistic + "std"], int(row["n_seeds"])
+        decimals = _decimals(mean, std, n)
+        return f"{mean:.{decimals}f}{_spread(std, n, f'.{decimals}f')}"
 
-    return _task_grid({(row["env"], row["variant"]): row for row in rows}, variants, text)
+    return _compact_grid(
+        {(row["env"], row["variant"]): row for row in rows},
+        variants,
+        text,
+        n_of=lambda row: int(row["n_seeds"]),
+        steps_of=lambda row: [int(n) for n in row["n_timesteps"].split("-")],
+    )
 
 
 def _stack(series: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
@@ -289,18 +349,32 @@ def _stack(series: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.
     return timesteps, np.stack([values[:length] for _, values in series])
 
 
-def curve_rows(runs: list[StudyRun], variants: list[str], env: str) -> list[dict]:
-    """Learning curves on ``env``: per variant, mean and std over seeds of the mean evaluation reward."""
+def bootstrap_band(values: np.ndarray, reps: int = 2000, seed: int = 0, level: float = 0.95) -> tuple[np.ndarray, np.ndarray]:
+    """The percentile bootstrap interval of the mean over seeds, at every point: ``values`` (n_seeds, length)
+    resampled ``reps`` times over seeds with replacement (the same resampled seeds at every point, so a band is
+    one curve's worth of draws). One seed: the interval is the curve itself."""
+    values = np.asarray(values, dtype=float)
+    draws = np.random.default_rng(seed).integers(0, len(values), size=(reps, len(values)))
+    means = values[draws].mean(axis=1)  # (reps, length)
+    tail = 100 * (1 - level) / 2
+    low, high = np.percentile(means, [tail, 100 - tail], axis=0)
+    return low, high
+
+
+def curve_rows(runs: list[StudyRun], variants: list[str], env: str, reps: int = 2000, seed: int = 0) -> list[dict]:
+    """Learning curves on ``env``: per variant, mean, sample std and the 95% bootstrap interval of the mean
+    (:func:`bootstrap_band`, ``reps`` resamples from ``seed``) over seeds of the mean evaluation reward."""
     rows = []
     for variant in variants:
         cell = [run for run in runs if run.env == env and run.variant == variant]
         if not cell:
             continue
         timesteps, curves = _stack([(run.evaluations.timesteps, run.evaluations.mean_curve) for run in cell])
-        for timestep, mean, std in zip(timesteps, curves.mean(axis=0), sample_std(curves, axis=0)):
-            rows.append(
-                dict(env=env, variant=variant, timestep=int(timestep), mean=float(mean), std=float(std), n_seeds=len(cell))
-            )
+        low, high = bootstrap_band(curves, reps, seed)
+        for i, timestep in enumerate(timesteps):
+            row = dict(env=env, variant=variant, timestep=int(timestep), mean=float(curves[:, i].mean()))
+            row |= dict(std=float(sample_std(curves[:, i])), ci_low=float(low[i]), ci_high=float(high[i]), n_seeds=len(cell))
+            rows.append(row)
     return rows
 
 
@@ -382,10 +456,11 @@ def _or_nan(values: np.ndarray | None, timesteps: np.ndarray) -> np.ndarray:
 
 
 def format_final_bias(rows: list[dict], variants: list[str], units: str = "critic") -> str:
-    """Markdown of the last Q-bias measurement of each (env, variant) in :func:`qbias_rows`, ``–`` where none.
+    """Markdown of the last Q-bias measurement of each (env, variant) in :func:`qbias_rows`, ``–`` where none,
+    the seeds in the column's heading and the step of the measurement in its own column.
 
     ``units="critic"``: REDQ-normalised bias in the critic's units, ``mean ± sample std over seeds [mean per-state
-    std]``; ``"task"``: the task-units bias ``Q / factor - G_task``, ``mean ± sample std``. Then the seeds and step."""
+    std]``; ``"task"``: the task-units bias ``Q / factor - G_task``, ``mean ± sample std``."""
     key = "redq" if units == "critic" else "task_units"
     last = {}
     for row in rows:
@@ -394,13 +469,15 @@ def format_final_bias(rows: list[dict], variants: list[str], units: str = "criti
 
     def text(row: dict) -> str:
         n = row[f"n_{key}"]
-        at = f"({_count(n, 'seed')}, at {_short_steps(row['timestep'])})"
         if units == "task":
-            return f"{row['task_units_mean']:+.1f}{_spread(row['task_units_std'], n)} {at}"
+            return f"{row['task_units_mean']:+.1f}{_spread(row['task_units_std'], n)}"
         per_state = "–" if not row["n_redq_state_std"] else f"{row['redq_state_std_mean']:.2f}"
-        return f"{row['redq_mean']:+.3f}{_spread(row['redq_std'], n, '.3f')} [{per_state}] {at}"
+        return f"{row['redq_mean']:+.3f}{_spread(row['redq_std'], n, '.3f')} [{per_state}]"
 
-    return _task_grid(last, variants, text)
+    return _compact_grid(
+        last, variants, text, n_of=lambda row: int(row[f"n_{key}"]), steps_of=lambda row: [row["timestep"]],
+        steps_heading="at step",
+    )  # fmt: skip
 
 
 def eta_ablation_rows(runs: list[StudyRun]) -> list[dict]:
@@ -453,11 +530,6 @@ def format_eta_ablation(rows: list[dict], statistic: str = "") -> str:
     )
 
 
-def _count(n: int, noun: str) -> str:
-    """'1 seed', '3 seeds'."""
-    return f"{n} {noun}{'' if n == 1 else 's'}"
-
-
 def _seeds_label(seeds: str) -> str:
     """'0 1 2' -> '0-2'; seeds that are not a run of consecutive integers stay listed."""
     numbers = [int(seed) for seed in seeds.split()]
@@ -484,9 +556,10 @@ def _pyplot():
     return pyplot
 
 
-def _save(figure, path: Path, legend_space: float = 0.0) -> Path:
-    """Lay out and write ``figure``; ``legend_space``: the figure's bottom fraction kept for a figure legend."""
-    figure.tight_layout(rect=(0.0, legend_space, 1.0, 1.0))
+def _save(figure, path: Path, legend_space: float = 0.0, top_space: float = 0.0) -> Path:
+    """Lay out and write ``figure``; ``legend_space`` / ``top_space``: the figure's bottom / top fraction kept for
+    a figure legend."""
+    figure.tight_layout(rect=(0.0, legend_space, 1.0, 1.0 - top_space))
     figure.savefig(path, dpi=120)
     _pyplot().close(figure)
     return path
@@ -511,10 +584,29 @@ def _legend_below(figure, variants: list[str], colours: dict[str, str], rows: li
     figure.legend(handles, variants, loc="lower center", ncol=len(variants), frameon=False)
 
 
+# One colour per variant, the same on every figure of the report and of the docs site (matplotlib's tab10 first).
+VARIANT_COLOURS = {
+    "ersac": "#1f77b4",
+    "sac": "#ff7f0e",
+    "sac-rscale": "#2ca02c",
+    "td3": "#d62728",
+    "ddpg": "#9467bd",
+    "emac": "#8c564b",
+    "ertd3": "#e377c2",
+    "tqc": "#7f7f7f",
+    "ertqc": "#bcbd22",
+    "crossq": "#17becf",
+    "ercrossq": "#393b79",
+}
+# for a variant outside the table above (an ablation), in the order they come
+OTHER_COLOURS = ("#637939", "#8c6d31", "#843c39", "#7b4173", "#3182bd", "#e6550d")
+
+
 def _colours(variants: list[str]) -> dict[str, str]:
-    """One colour per variant, the same in every panel and figure of a report."""
-    cycle = _pyplot().rcParams["axes.prop_cycle"].by_key()["color"]
-    return {variant: cycle[i % len(cycle)] for i, variant in enumerate(variants)}
+    """The colour of each variant: :data:`VARIANT_COLOURS`, others from :data:`OTHER_COLOURS` in their order."""
+    others = [variant for variant in variants if variant not in VARIANT_COLOURS]
+    extra = {variant: OTHER_COLOURS[i % len(OTHER_COLOURS)] for i, variant in enumerate(others)}
+    return {variant: VARIANT_COLOURS.get(variant) or extra[variant] for variant in variants}
 
 
 def _seed_counts(rows: list[dict], key: str = "n_seeds") -> str:
@@ -522,27 +614,48 @@ def _seed_counts(rows: list[dict], key: str = "n_seeds") -> str:
     return ", ".join(f"{variant} {n}" for variant, n in counts.items())
 
 
+def _legend_above(figure, variants: list[str], colours: dict[str, str], rows: list[dict], fontsize: int = 12) -> None:
+    """One legend above the panels, for the variants that have rows, in the report's order."""
+    from matplotlib.lines import Line2D
+
+    variants = [variant for variant in variants if any(row["variant"] == variant for row in rows)]
+    handles = [Line2D([], [], color=colours[variant], linewidth=3) for variant in variants]
+    figure.legend(handles, variants, loc="upper center", ncol=len(variants), frameon=False, fontsize=fontsize)
+
+
+def _seeds_line(rows: list[dict]) -> str:
+    """'5 seeds', or '5 seeds (emac 3)' where a variant of the panel has another number."""
+    counts = {row["variant"]: row["n_seeds"] for row in rows}
+    usual = _usual_count(list(counts.values()))
+    others = ", ".join(f"{variant} {n}" for variant, n in counts.items() if n != usual)
+    return f"{usual} seed{'s' if usual != 1 else ''}" + (f" ({others})" if others else "")
+
+
 def _write_curves(rows: list[dict], variants: list[str], out_dir: Path) -> list[Path]:
-    """``curves.png``: a panel per task, mean ± sample std over seeds of the mean evaluation reward."""
+    """``curves.png``: a panel per task, two to a row, with the mean over seeds of the mean evaluation reward and
+    the 95% bootstrap interval of that mean as a band; one legend above the panels."""
+    from matplotlib.ticker import FuncFormatter
+
     envs = list(dict.fromkeys(row["env"] for row in rows))
     colours = _colours(variants)
-    figure, panels = _panels(len(envs), 3, 4.6, 3.4)
+    figure, panels = _panels(len(envs), 2, 5.2, 3.9)
     for axes, env in zip(panels, envs):
         in_env = [row for row in rows if row["env"] == env]
         for variant in dict.fromkeys(row["variant"] for row in in_env):
             curve = [row for row in in_env if row["variant"] == variant]
             timesteps = [row["timestep"] for row in curve]
-            mean, std = np.array([row["mean"] for row in curve]), np.array([row["std"] for row in curve])
-            axes.plot(timesteps, mean, color=colours[variant], linewidth=1.2)
-            axes.fill_between(timesteps, mean - std, mean + std, color=colours[variant], alpha=0.15)
-        axes.set_title(f"{env}\nseeds: {_seed_counts(in_env)}", fontsize=9)
-        axes.set_xlabel("environment steps", fontsize=8)
-        axes.set_ylabel("mean evaluation reward", fontsize=8)
-        axes.tick_params(labelsize=7)
+            axes.plot(timesteps, [row["mean"] for row in curve], color=colours[variant], linewidth=2)
+            band = [row["ci_low"] for row in curve], [row["ci_high"] for row in curve]
+            axes.fill_between(timesteps, *band, color=colours[variant], alpha=0.2, linewidth=0)
+        axes.set_title(f"{env}\n{_seeds_line(in_env)}", fontsize=13)
+        axes.set_xlabel("environment steps", fontsize=13)
+        axes.set_ylabel("evaluation return", fontsize=13)
+        axes.tick_params(labelsize=12)
+        axes.xaxis.set_major_formatter(FuncFormatter(lambda x, _: _short_steps(int(x)) if x >= 0 else ""))
         axes.grid(alpha=0.3)
-    _legend_below(figure, variants, colours, rows)
-    figure.suptitle("Learning curves: mean ± sample std over seeds", fontsize=11)
-    return [_save(figure, out_dir / "curves.png", legend_space=0.05), _write_csv(out_dir / "curves.csv", rows)]
+    _legend_above(figure, variants, colours, rows, fontsize=14)
+    height = figure.get_size_inches()[1]
+    return [_save(figure, out_dir / "curves.png", top_space=0.55 / height), _write_csv(out_dir / "curves.csv", rows)]
 
 
 def _compress_early_outliers(axes, series: list[tuple[np.ndarray, np.ndarray]]) -> None:
@@ -597,11 +710,14 @@ def _write_qbias(rows: list[dict], variants: list[str], out_dir: Path) -> list[P
     return [_save(figure, out_dir / "qbias.png", legend_space=0.04), _write_csv(out_dir / "qbias.csv", rows)]
 
 
-def _interval_panel(axes, labels: list[str], centre: list[float], low: list[float], high: list[float], title: str) -> None:
+def _interval_panel(
+    axes, labels: list[str], centre: list[float], low: list[float], high: list[float], title: str, colours: list[str]
+) -> None:
     y = np.arange(len(labels))[::-1]
     centre_array = np.array(centre)
     errors = [np.nan_to_num(centre_array - np.array(low)), np.nan_to_num(np.array(high) - centre_array)]
-    axes.errorbar(centre_array, y, xerr=errors, fmt="o", capsize=4)
+    for i, colour in enumerate(colours):
+        axes.errorbar(centre_array[i], y[i], xerr=[[errors[0][i]], [errors[1][i]]], fmt="o", capsize=4, color=colour)
     axes.set_yticks(y, labels)
     axes.set_xlim(-0.05, 1.05)
     axes.set_title(title, fontsize=10)
@@ -673,20 +789,22 @@ def _write_aggregates(
         ]
     lines.append("")
 
+    colours = _colours(variants)
     figure, (left, right) = _pyplot().subplots(1, 2, figsize=(10, 0.5 * max(len(iqm), len(improvement), 2) + 1.6))
     _interval_panel(left, [row["variant"] for row in iqm], [row["iqm"] for row in iqm], [row["ci_low"] for row in iqm],
-                    [row["ci_high"] for row in iqm], "IQM of normalised final performance")  # fmt: skip
+                    [row["ci_high"] for row in iqm], "IQM of normalised final performance",
+                    [colours[row["variant"]] for row in iqm])  # fmt: skip
     left.set_xlabel(f"pool: {len(pool.envs)} tasks x {len(pool.seeds)} seeds", fontsize=8)
     if improvement:
         _interval_panel(right, [f"{row['x']} > {row['y']}" for row in improvement],
                         [row["probability"] for row in improvement], [row["ci_low"] for row in improvement],
-                        [row["ci_high"] for row in improvement], "Probability of improvement")  # fmt: skip
+                        [row["ci_high"] for row in improvement], "Probability of improvement",
+                        [colours[row["x"]] for row in improvement])  # fmt: skip
         right.axvline(0.5, color="black", linewidth=0.8)
     else:
         right.set_visible(False)
     written.append(_save(figure, out_dir / "aggregate.png"))
 
-    colours = _colours(variants)
     figure, axes = _pyplot().subplots(figsize=(6.4, 4.2))
     for variant in pool.scores:
         curve = [row for row in profiles if row["variant"] == variant]
@@ -766,7 +884,7 @@ def _write_summary(
     if out_dir / "qbias_final.md" in written:  # not a stale file of an earlier report
         lines += ["## Q-value bias at the last measurement, in the critic's units (REDQ-normalised)", ""]
         lines += ["`(Q - G) / mean |G|`, G the return of the reward the critic learns: mean ± sample std over seeds;"]
-        lines += ["in brackets the mean over seeds of the per-state std; then the seeds and the step.", ""]
+        lines += ["in brackets the mean over seeds of the per-state std.", ""]
         lines += [(out_dir / "qbias_final.md").read_text(), ""]
         lines += ["## Q-value bias at the last measurement, in the task's units (labelled: mostly the reward factor)", ""]
         lines += ["`Q / factor - G_task`: mean ± sample std over seeds.", ""]
@@ -819,7 +937,7 @@ def write_report(
     written: list[Path] = []
     statistics = ""
     if main:
-        written += _write_main(main, variants, out_dir)
+        written += _write_main(main, variants, out_dir, bootstrap_samples, seed)
         finals = {(run.env, run.variant, run.seed): run.final for run in main}
         stats_written, statistics = _write_statistics(finals, variants, out_dir, bootstrap_samples, seed)
         written += stats_written
@@ -833,15 +951,16 @@ def write_report(
     return written
 
 
-def _write_main(main: list[StudyRun], variants: list[str], out_dir: Path) -> list[Path]:
-    """Table 1 (the three statistics), the curves and the Q bias of the main variants' runs."""
+def _write_main(main: list[StudyRun], variants: list[str], out_dir: Path, reps: int = 2000, seed: int = 0) -> list[Path]:
+    """Table 1 (the three statistics), the curves and the Q bias of the main variants' runs; ``reps`` and ``seed``:
+    the curves' bootstrap."""
     rows = table_rows(main, variants)
     (out_dir / "table_final.md").write_text(format_table(rows, variants, "final_"))
     (out_dir / "table.md").write_text(format_table(rows, variants))
     (out_dir / "table_curve_mean.md").write_text(format_table(rows, variants, "curve_"))
     written = [out_dir / "table_final.md", out_dir / "table.md", out_dir / "table_curve_mean.md"]
     written.append(_write_csv(out_dir / "table.csv", rows))
-    curves = [row for env in _envs(main) for row in curve_rows(main, variants, env)]
+    curves = [row for env in _envs(main) for row in curve_rows(main, variants, env, reps, seed)]
     written += _write_curves(curves, variants, out_dir)
     bias = qbias_rows(main, variants)
     if bias:
