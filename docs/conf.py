@@ -42,6 +42,8 @@ autodoc_default_options = {"members": True, "show-inheritance": True}
 
 html_theme = "furo"
 html_title = f"sb3-ersac {release}"
+html_static_path = ["_static"]
+html_css_files = ["study-tables.css"]  # the report's tables, one mean ± std per cell on a line
 
 
 # -- Links into docs/results/ -------------------------------------------------------------------------
