@@ -1,0 +1,116 @@
+"""The docs describe the project as it is, and the pages that quote the study agree with the report's output.
+
+- No file of the docs tree, the README or the changelog mentions a work session or cites a tracker issue:
+  the history lives in git and in the changelog's releases.
+- No page heading is dated (the changelog's releases aside): a page says what is true now.
+- The algorithm pages take the study's numbers from the files the report writes (they include them), and
+  those files are what the report writes from the committed runs today.
+"""
+
+import csv
+import re
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+DOCS = ROOT / "docs"
+RESULTS = DOCS / "results"
+
+WORK_PROCESS = [
+    (re.compile(r"\bsessions?\b", re.IGNORECASE), "a work session"),
+    (re.compile(r"\bissues?\s*#?\d+", re.IGNORECASE), "a tracker issue"),
+    (re.compile(r"(?<![\w&/])#\d+\b"), "a tracker issue"),
+]
+DATED_HEADING = re.compile(r"^#{1,6} .*\b20\d\d-\d\d-\d\d\b", re.MULTILINE)
+BINARY = {".png", ".npz", ".zip", ".pt", ".pkl", ".jpg", ".svg"}
+
+
+def prose_files() -> list[Path]:
+    """The docs tree's text files (not the raw run data of ``docs/results/study/``), the README and the changelog."""
+    files = [ROOT / "README.md", ROOT / "CHANGELOG.md"]
+    for path in sorted(DOCS.rglob("*")):
+        inside_runs = (RESULTS / "study") in path.parents
+        if path.is_file() and path.suffix not in BINARY and not inside_runs and "_build" not in path.parts:
+            files.append(path)
+    return files
+
+
+def name(path: Path) -> str:
+    return path.relative_to(ROOT).as_posix()
+
+
+@pytest.mark.parametrize("path", prose_files(), ids=name)
+def test_no_page_mentions_a_work_session_or_a_tracker_issue(path):
+    text = path.read_text()
+    found = [f"{what}: {match.group(0)!r}" for pattern, what in WORK_PROCESS for match in pattern.finditer(text)]
+    if path.name != "CHANGELOG.md":  # a release's heading carries its date
+        found += [f"a dated heading: {match.group(0)!r}" for match in DATED_HEADING.finditer(text)]
+    assert not found, f"{name(path)} describes the work process, not the project: {'; '.join(found[:5])}"
+
+
+def test_the_index_lists_pages_not_their_headings():
+    """Every table of contents on the landing page stops at the page titles (``:maxdepth: 1``)."""
+    index = (DOCS / "index.md").read_text()
+    depths = re.findall(r":maxdepth: (\d+)", index)
+    assert depths and set(depths) == {"1"}, depths
+
+
+MODULE_PAGES = [DOCS / "modules" / "ersac.md", DOCS / "modules" / "emac.md"]
+INCLUDE = re.compile(r"```\{(include|image)\} (\S+)")
+
+
+def included(page: Path) -> list[Path]:
+    return [(page.parent / target).resolve() for _, target in INCLUDE.findall(page.read_text())]
+
+
+def without_code_and_directives(text: str) -> str:
+    return re.sub(r"```.*?```", "", text, flags=re.DOTALL)
+
+
+@pytest.mark.parametrize("page", MODULE_PAGES, ids=name)
+def test_an_algorithm_page_shows_the_results_pages_table_and_writes_no_number_of_its_own(page):
+    results_page = set(included(DOCS / "results.md"))
+    table = (RESULTS / "table_final.md").resolve()
+    from_results = [path for path in included(page) if RESULTS in path.parents]
+    assert table in from_results and table in results_page
+    for path in from_results:
+        assert path.is_file() and path.parent == RESULTS, f"{name(page)} shows {path}, not a file the report writes"
+        assert path in results_page, f"{name(page)} shows {path.name}, which the results page does not"
+    # a mean ± std written by hand could disagree with the report; the page's numbers come from its includes
+    text = without_code_and_directives(page.read_text())
+    assert not re.findall(r"-?\d[\d.]*\s*±\s*\d", text), f"{name(page)} writes results by hand"
+
+
+def read_csv(path: Path) -> list[dict]:
+    with open(path, newline="") as file:
+        return list(csv.DictReader(file))
+
+
+def test_the_results_pages_aggregates_are_the_reports():
+    """Each ``0.52 [0.36, 0.68]`` the results page writes is an IQM or a probability of improvement with its
+    interval in ``aggregate.csv`` or ``improvement.csv``, at two decimals."""
+    rows = read_csv(RESULTS / "aggregate.csv") + read_csv(RESULTS / "improvement.csv")
+    known = {
+        tuple(f"{float(row[key]):.2f}" for key in (centre, "ci_low", "ci_high"))
+        for row in rows
+        for centre in ("iqm", "probability")
+        if centre in row
+    }
+    text = without_code_and_directives((DOCS / "results.md").read_text())
+    quoted = re.findall(r"(\d\.\d\d) \[(\d\.\d\d), (\d\.\d\d)\]", text)
+    assert quoted, "the results page quotes no aggregate"
+    assert set(quoted) <= known, set(quoted) - known
+
+
+def test_the_committed_tables_are_what_the_report_writes_from_the_committed_runs():
+    pytest.importorskip("matplotlib")
+    from sb3_ersac.study import report
+
+    runs = report.load_study(RESULTS / "study")
+    present = {run.variant for run in runs}
+    variants = [variant for variant in report.MAIN_VARIANTS if variant in present]
+    rows = report.table_rows([run for run in runs if run.variant in variants], variants)
+    assert (RESULTS / "table_final.md").read_text() == report.format_table(rows, variants, "final_")
+    assert (RESULTS / "table.md").read_text() == report.format_table(rows, variants)
+    assert (RESULTS / "table_curve_mean.md").read_text() == report.format_table(rows, variants, "curve_")
