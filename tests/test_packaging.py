@@ -81,7 +81,8 @@ def test_the_wheel_carries_the_top_level_configs_and_rl_zoo3_reads_them_from_it(
     run([sys.executable, "-m", "build", "--wheel", "--no-isolation", "--outdir", dist, ROOT], tmp_path, timeout=600)
     (wheel,) = dist.glob("sb3_ersac-*.whl")
     with zipfile.ZipFile(wheel) as archive:
-        packaged = {Path(name).name: archive.read(name) for name in archive.namelist() if name.startswith("sb3_ersac/hyperparams/")}
+        configs = [name for name in archive.namelist() if name.startswith("sb3_ersac/hyperparams/")]
+        packaged = {Path(name).name: archive.read(name) for name in configs}
         archive.extractall(tmp_path / "site")
     assert packaged == {path.name: path.read_bytes() for path in (ROOT / "hyperparams").glob("*.yml")}
 
