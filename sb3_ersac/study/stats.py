@@ -30,7 +30,7 @@ PAPER_TASKS = (
     "HalfCheetah-v5", "Hopper-v5", "InvertedPendulum-v5", "LunarLanderContinuous-v3", "Pusher-v5", "Walker2d-v5",
 )  # fmt: skip
 # The variants pooled for the headline aggregates, and the pairs compared (first minus second): ERSAC against
-# SAC and the control, and each other expanded algorithm against its base (issue 20).
+# SAC and the control, and each other expanded algorithm against its base.
 POOLED_VARIANTS = ("ersac", "sac", "sac-rscale")
 COMPARISONS = (("ersac", "sac"), ("ersac", "sac-rscale"), ("ertd3", "td3"), ("ertqc", "tqc"), ("ercrossq", "crossq"))
 CONFIDENCE = 0.95
