@@ -556,10 +556,9 @@ def _pyplot():
     return pyplot
 
 
-def _save(figure, path: Path, legend_space: float = 0.0, top_space: float = 0.0) -> Path:
-    """Lay out and write ``figure``; ``legend_space`` / ``top_space``: the figure's bottom / top fraction kept for
-    a figure legend."""
-    figure.tight_layout(rect=(0.0, legend_space, 1.0, 1.0 - top_space))
+def _save(figure, path: Path, top_space: float = 0.0) -> Path:
+    """Lay out and write ``figure``; ``top_space``: the figure's top fraction kept for a figure legend."""
+    figure.tight_layout(rect=(0.0, 0.0, 1.0, 1.0 - top_space))
     figure.savefig(path, dpi=120)
     _pyplot().close(figure)
     return path
@@ -573,15 +572,6 @@ def _panels(n: int, columns: int, width: float, height: float):
     for extra in axes.flat[n:]:
         extra.set_visible(False)
     return figure, list(axes.flat[:n])
-
-
-def _legend_below(figure, variants: list[str], colours: dict[str, str], rows: list[dict]) -> None:
-    """One legend under the panels, for the variants that have rows, in the report's order."""
-    from matplotlib.lines import Line2D
-
-    variants = [variant for variant in variants if any(row["variant"] == variant for row in rows)]
-    handles = [Line2D([], [], color=colours[variant], marker="o", markersize=4) for variant in variants]
-    figure.legend(handles, variants, loc="lower center", ncol=len(variants), frameon=False)
 
 
 # One colour per variant, the same on every figure of the report and of the docs site (matplotlib's tab10 first).
@@ -706,8 +696,9 @@ def _write_qbias(rows: list[dict], variants: list[str], out_dir: Path) -> list[P
         task.set_ylabel("Q / factor - G_task, task's units", fontsize=8)
     for axes in panels[-1]:
         axes.set_xlabel("environment steps", fontsize=8)
-    _legend_below(figure, variants, colours, rows)
-    return [_save(figure, out_dir / "qbias.png", legend_space=0.04), _write_csv(out_dir / "qbias.csv", rows)]
+    _legend_above(figure, variants, colours, rows)
+    height = figure.get_size_inches()[1]
+    return [_save(figure, out_dir / "qbias.png", top_space=0.5 / height), _write_csv(out_dir / "qbias.csv", rows)]
 
 
 def _interval_panel(
