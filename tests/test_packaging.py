@@ -73,12 +73,30 @@ def test_wheel_in_a_fresh_venv_trains_and_enjoys_through_rl_zoo3(tmp_path):
     assert "episodic memory is empty" not in enjoyed.stdout + enjoyed.stderr
 
 
+# what the sdist carries: the tree a build starts from
+SOURCES = ["sb3_ersac", "hyperparams", "pyproject.toml", "setup.py", "MANIFEST.in", "LICENSE", "README.md"]
+SOURCES += ["_sb3_ersac_zoo_hook.py", "sb3_ersac_zoo.pth"]
+
+
+def copy_sources(destination: Path) -> Path:
+    """The checkout's build inputs copied to ``destination`` (links kept as links), so that a build leaves no
+    ``build/`` or ``*.egg-info`` in the checkout."""
+    destination.mkdir(parents=True)
+    for name in SOURCES:
+        if (ROOT / name).is_dir():
+            shutil.copytree(ROOT / name, destination / name, symlinks=True, ignore=shutil.ignore_patterns("__pycache__"))
+        else:
+            shutil.copy2(ROOT / name, destination / name)
+    return destination
+
+
 @pytest.mark.slow
 def test_the_wheel_carries_the_top_level_configs_and_rl_zoo3_reads_them_from_it(tmp_path):
     """The YAMLs are edited in the top-level ``hyperparams/``; the non-editable wheel holds copies at
     ``sb3_ersac/hyperparams/``, and the literal ``python -m rl_zoo3.train --algo ersac`` reads them there."""
     dist = tmp_path / "dist"
-    run([sys.executable, "-m", "build", "--wheel", "--no-isolation", "--outdir", dist, ROOT], tmp_path, timeout=600)
+    source = copy_sources(tmp_path / "source")
+    run([sys.executable, "-m", "build", "--wheel", "--no-isolation", "--outdir", dist, source], tmp_path, timeout=600)
     (wheel,) = dist.glob("sb3_ersac-*.whl")
     with zipfile.ZipFile(wheel) as archive:
         configs = [name for name in archive.namelist() if name.startswith("sb3_ersac/hyperparams/")]
@@ -105,23 +123,12 @@ def test_the_wheel_carries_the_top_level_configs_and_rl_zoo3_reads_them_from_it(
     assert (work / "logs" / "ersac" / "Pendulum-v1_1" / "Pendulum-v1.zip").is_file()
 
 
-# what the sdist carries: the tree a build starts from
-SOURCES = ["sb3_ersac", "hyperparams", "pyproject.toml", "setup.py", "MANIFEST.in", "LICENSE", "README.md"]
-SOURCES += ["_sb3_ersac_zoo_hook.py", "sb3_ersac_zoo.pth"]
-
-
 @pytest.mark.parametrize("hook", ["build_editable", "build_wheel"])
 def test_the_build_emits_no_warning(tmp_path, hook):
     """setuptools reports a layout it has to guess (the editable finder's "folders in your working directory
     with the same name as your package"), deprecated settings and missing files as warnings, which pip prints
     as BuildBackendWarning; ``-W error`` turns each into a failed build."""
-    source = tmp_path / "source"
-    for name in SOURCES:
-        if (ROOT / name).is_dir():
-            shutil.copytree(ROOT / name, source / name, symlinks=True, ignore=shutil.ignore_patterns("__pycache__"))
-        else:
-            source.mkdir(exist_ok=True)
-            shutil.copy2(ROOT / name, source / name)
+    source = copy_sources(tmp_path / "source")
     child_env = {key: value for key, value in os.environ.items() if key not in ("PYTHONPATH", "PYTHONDONTWRITEBYTECODE")}
     built = run(
         [sys.executable, "-W", "error", "-c", f"from setuptools import build_meta; build_meta.{hook}({str(tmp_path)!r})"],
