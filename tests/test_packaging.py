@@ -41,7 +41,7 @@ def test_installed_version_is_the_package_version():
 @pytest.mark.slow
 def test_wheel_in_a_fresh_venv_trains_and_enjoys_through_rl_zoo3(tmp_path):
     dist = tmp_path / "dist"
-    run([sys.executable, "-m", "build", "--wheel", "--outdir", dist, ROOT], ROOT)
+    run([sys.executable, "-m", "build", "--wheel", "--outdir", dist, copy_sources(tmp_path / "source")], tmp_path)
     (wheel,) = dist.glob("sb3_ersac-*.whl")
 
     environment = tmp_path / "venv"
