@@ -182,14 +182,15 @@ class EMACReplayBuffer(MemoryReplayBuffer):
     ) -> EMACReplayBufferSamples:
         if env_indices is None:  # same draw as ReplayBuffer._get_samples
             env_indices = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))
+        # Box observations only (the memory refuses Dict spaces), so _normalize_obs returns an array here.
         data = (
-            self._normalize_obs(self.observations[batch_inds, env_indices, :], env),
+            cast(np.ndarray, self._normalize_obs(self.observations[batch_inds, env_indices, :], env)),
             self.actions[batch_inds, env_indices, :],
-            self._normalize_obs(self.next_observations[batch_inds, env_indices, :], env),
+            cast(np.ndarray, self._normalize_obs(self.next_observations[batch_inds, env_indices, :], env)),
             (self.dones[batch_inds, env_indices] * (1 - self.timeouts[batch_inds, env_indices])).reshape(-1, 1),
             self._normalize_reward(self.rewards[batch_inds, env_indices].reshape(-1, 1), env),
         )
-        observations, actions, next_observations, dones, rewards = map(self.to_torch, data)
+        observations, actions, next_observations, dones, rewards = (self.to_torch(array) for array in data)
         slots = th.as_tensor(batch_inds * self.memory.n_columns + env_indices, device=self.device)
         values, valid = self.memory_values(slots)
         values = scale_returns_like_rewards(values, env)
