@@ -1,15 +1,24 @@
 #!/usr/bin/env bash
-# Creates .venv (if missing) and installs sb3-ersac with its test and rl-zoo3 extras.
-# Installs torch==2.13.0 first where no torch is present: a bare "torch" would pull a
-# multi-GB CUDA build, while 2.13.0 (CPU) is what this project is tested with.
+# Creates a venv (.venv, or $VENV) and installs sb3-ersac with its [dev] extra from the pinned environment,
+# requirements/dev.txt (refresh it with `bash scripts/lock.sh`).
+#   --latest   ignore the lock: the newest versions pyproject.toml's ranges allow (scripts/test.sh --latest)
+# Installs torch==2.13.0 first where no torch is present: a bare "torch" would pull a multi-GB CUDA build,
+# while 2.13.0 (CPU) is what this project is tested with.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PYTHON=${PYTHON:-python3}
-if [ ! -x .venv/bin/python ]; then
-  "$PYTHON" -m venv .venv
+VENV=${VENV:-.venv}
+if [ ! -x "$VENV/bin/python" ]; then
+  "$PYTHON" -m venv "$VENV"
 fi
-.venv/bin/python -m pip install -q --upgrade pip
-if ! .venv/bin/python -c "import torch" 2>/dev/null; then
-  .venv/bin/python -m pip install -q torch==2.13.0
+if ! "$VENV/bin/python" -c "import torch" 2>/dev/null; then
+  "$VENV/bin/python" -m pip install -q torch==2.13.0
 fi
-.venv/bin/python -m pip install -q -e ".[dev]"
+if [ "${1:-}" = "--latest" ]; then
+  "$VENV/bin/python" -m pip install -q --upgrade pip
+  "$VENV/bin/python" -m pip install -q --upgrade --upgrade-strategy eager -e ".[dev]"
+else
+  "$VENV/bin/python" -m pip install -q -r requirements/dev.txt
+  "$VENV/bin/python" -m pip install -q --no-deps -e .
+  "$VENV/bin/python" -m pip check
+fi
