@@ -110,8 +110,17 @@ def test_load_refuses_to_override_memory_settings(trained):
     _, path = trained
     with pytest.raises(ValueError, match="cannot override 'key_dim'"):
         ERSAC.load(path, custom_objects={"key_dim": 4})
-    with pytest.raises(ValueError, match="cannot override 'n_neighbors'"):
+    with pytest.raises(ValueError, match=r"cannot override 'n_neighbors' \(saved 2, given 3\)"):
         ERSAC.load(path, n_neighbors=3)
+    with pytest.raises(ValueError, match="cannot override 'use_past_state'"):
+        ERSAC.load(path, use_past_state=1)  # equal to True, but not the same setting
+
+
+def test_load_takes_memory_settings_equal_to_the_saved_ones(trained):
+    """Defect: rl-zoo3's -i passes the config's settings to load, which refused even the saved values."""
+    model, path = trained
+    loaded = ERSAC.load(path, eta=model.eta, n_neighbors=2, buffer_size=model.buffer_size, custom_objects={"key_dim": 10})
+    assert (loaded.eta, loaded.n_neighbors, loaded.key_dim) == (model.eta, 2, 10)
 
 
 def test_loading_a_stock_sac_zip_gets_one_sentence(tmp_path):

@@ -233,6 +233,22 @@ def test_explicit_entry_points_without_the_hook_and_own_conf_file_wins(trained, 
     assert (model.eta, model.buffer_size, model.num_timesteps) == (0.125, 500, 200)
 
 
+@pytest.mark.parametrize("algo", ["ersac", "emac", "ertd3", "ertqc", "ercrossq"])
+def test_continue_training_with_i_for_every_algorithm(installed, tmp_path, algo):
+    """Defect: rl-zoo3's ``-i`` hands the config's memory settings to ``load``, which refused them even when equal."""
+    if algo in ("ertqc", "ercrossq"):
+        pytest.importorskip("sb3_contrib")
+    train = ["-m", "rl_zoo3.train", "--algo", algo, "--env", "Pendulum-v1", "-n", "300", "--seed", "0", "-f", "logs"]
+    python([*train, *THREADS], tmp_path)
+    agent = tmp_path / "logs" / algo / "Pendulum-v1_1" / "Pendulum-v1.zip"
+    python([*train, *THREADS, "-i", agent], tmp_path)
+    assert (tmp_path / "logs" / algo / "Pendulum-v1_2" / "Pendulum-v1.zip").is_file()
+    if algo != "emac":  # EMAC's zip holds no memory: its settings may change on load
+        changed = python([*train, *THREADS, "-i", agent, "-params", "n_neighbors:3"], tmp_path, check=False)
+        assert changed.returncode != 0
+        assert "cannot override 'n_neighbors' (saved 2, given 3)" in changed.stderr
+
+
 def test_stock_sac_still_uses_rl_zoo3_defaults(installed, tmp_path):
     result = python(["-m", "rl_zoo3.train", "--algo", "sac", "--env", "Pendulum-v1", "-n", "150", *THREADS], tmp_path)
     rl_zoo3_yml = Path(sys.modules["rl_zoo3"].__file__).parent / "hyperparams" / "sac.yml"

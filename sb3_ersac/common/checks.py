@@ -95,14 +95,26 @@ def check_off_policy_options(
         )
 
 
-def check_no_memory_override(algo: str, names: tuple[str, ...], custom_objects: dict | None, kwargs: dict) -> None:
-    """``load`` must not override a setting the saved memory was built with: the two would disagree."""
-    for name in names:
-        if name in (custom_objects or {}) or name in kwargs:
-            raise ValueError(
-                f"{algo}.load cannot override {name!r}: the saved episodic memory was built with the saved value, "
-                f"and the model and its memory would disagree. Load without it, or train a new {algo} with that setting."
-            )
+def check_no_memory_override(
+    algo: str, names: tuple[str, ...], custom_objects: dict | None, kwargs: dict, saved: dict[str, Any]
+) -> None:
+    """``load`` must not change a setting the saved memory was built with: the two would disagree. A value equal to
+    the saved one (rl-zoo3's ``-i`` passes the config's settings to ``load``) changes nothing and passes."""
+    for source in (custom_objects or {}, kwargs):
+        for name in names:
+            if name in source and (name not in saved or not _same_value(source[name], saved[name])):
+                raise ValueError(
+                    f"{algo}.load cannot override {name!r} (saved {saved.get(name)!r}, given {source[name]!r}): the "
+                    "saved episodic memory was built with the saved value, and the model and its memory would "
+                    f"disagree. Load without it, or train a new {algo} with that setting."
+                )
+
+
+def _same_value(given: Any, saved: Any) -> bool:
+    # 1 and 1.0 are the same eta; True and 1 are not the same use_past_state
+    if isinstance(given, bool) or isinstance(saved, bool):
+        return type(given) is type(saved) and given == saved
+    return bool(given == saved)
 
 
 def check_same_settings(path: Any, saved: dict[str, Any], model: dict[str, Any]) -> None:

@@ -18,6 +18,7 @@ sentence that says why (:data:`SUPPORTED_BASES`).
 from __future__ import annotations
 
 import io
+import json
 import pathlib
 import warnings
 import zipfile
@@ -318,8 +319,8 @@ class EpisodicExpansion(OffPolicyAlgorithm):
         """Load like SB3 and restore the saved episodic memory, so the model acts as before saving.
 
         The memory's settings (``eta``, ``n_neighbors``, ``key_dim``, ...) and ``buffer_size`` cannot be
-        overridden here, through ``custom_objects`` or keyword arguments: the saved memory has its own."""
-        check_no_memory_override(cls.__name__, MEMORY_SETTINGS, custom_objects, kwargs)
+        changed here, through ``custom_objects`` or keyword arguments: the saved memory has its own. Values equal to
+        the saved ones pass (rl-zoo3's ``-i`` hands the config's settings to ``load``)."""
         # Read the memory first: a zip without one (a stock SAC model, say) gets this sentence, not a TypeError
         with open_path(path, "r", verbose=0, suffix="zip") as file:
             with zipfile.ZipFile(file) as archive:
@@ -328,6 +329,9 @@ class EpisodicExpansion(OffPolicyAlgorithm):
                         f"{path} has no {MEMORY_FILE}: it was not saved by {cls.__name__}.save (a model of its base "
                         "algorithm, say), so it cannot act with a memory. Load it with the class that saved it."
                     )
+                # the memory settings are plain JSON values in SB3's "data" member
+                saved = json.loads(archive.read("data")) if "data" in archive.namelist() else {}
+                check_no_memory_override(cls.__name__, MEMORY_SETTINGS, custom_objects, kwargs, saved)
                 with archive.open(MEMORY_FILE) as member:
                     state = th.load(io.BytesIO(member.read()), map_location="cpu", weights_only=True)
             file.seek(0)
