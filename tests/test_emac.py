@@ -408,11 +408,17 @@ def test_replay_buffer_round_trip_keeps_the_memory_and_training_resumes(trained,
         ({"temperature": 0}, None, "temperature must be one of"),
         ({"action_noise": "ou"}, None, "action_noise must be 'normal'"),
         ({"policy_kwargs": {"n_critics": 2}}, None, "EMAC has one critic"),
+        ({"n_neighbors": 500, "buffer_size": 200}, None, "got n_neighbors=500 but buffer_size=200"),
     ],
 )
 def test_bad_input_gets_one_clear_sentence(kwargs, env, message):
     with pytest.raises(ValueError, match=message):
         EMAC("MlpPolicy", env() if env else "Pendulum-v1", **kwargs)
+
+
+def test_include_self_that_is_not_a_bool_is_refused():
+    with pytest.raises(TypeError, match="include_self must be True or False; got 'no'"):
+        EMAC("MlpPolicy", "Pendulum-v1", include_self="no")
 
 
 def test_loading_another_buffer_type_is_refused(tmp_path):

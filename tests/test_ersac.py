@@ -127,11 +127,21 @@ def test_memory_and_networks_run_on_cuda():
         ({"return_horizon": 0}, None, "return_horizon must be an integer"),
         ({"neighbor_weighting": "gaussian"}, None, "neighbor_weighting must be one of"),
         ({"reward_key": "action"}, None, "reward_key must be one of"),
+        ({"past_features_dim": 0}, None, "past_features_dim must be an integer of at least 1"),
+        ({"past_features_dim": -4}, None, "past_features_dim must be an integer of at least 1"),
+        ({"n_neighbors": 500, "buffer_size": 200}, None, "got n_neighbors=500 but buffer_size=200"),
     ],
 )
 def test_bad_input_gets_one_clear_sentence(kwargs, env, message):
     with pytest.raises(ValueError, match=message):
         ERSAC("MlpPolicy", env() if env else "Pendulum-v1", **kwargs)
+
+
+@pytest.mark.parametrize("value", ["no", "False", 0, None])
+def test_a_switch_that_is_not_a_bool_is_refused(value):
+    """Defect: use_past_state="no" was read as True."""
+    with pytest.raises(TypeError, match=f"use_past_state must be True or False; got {value!r}"):
+        ERSAC("MlpPolicy", "Pendulum-v1", use_past_state=value)
 
 
 def test_training_with_the_neighbor_cache_equals_training_with_brute_force():

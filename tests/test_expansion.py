@@ -97,6 +97,12 @@ def test_refusals_are_ersacs(expanded, tmp_path):
         expanded("MlpPolicy", "Pendulum-v1", eta=float("nan"))
     with pytest.raises(ValueError, match="needs an episodic replay buffer"):
         expanded("MlpPolicy", "Pendulum-v1", replay_buffer_class=dict)
+    with pytest.raises(ValueError, match=f"{name} got n_neighbors=500 but buffer_size=200"):
+        expanded("MlpPolicy", "Pendulum-v1", n_neighbors=500, buffer_size=200)
+    with pytest.raises(ValueError, match="past_features_dim must be an integer of at least 1"):
+        expanded("MlpPolicy", "Pendulum-v1", past_features_dim=0)
+    with pytest.raises(TypeError, match="use_past_state must be True or False"):
+        expanded("MlpPolicy", "Pendulum-v1", use_past_state="no")
     base = next(base for cls, base in PAIRS if cls is expanded)
     base("MlpPolicy", "Pendulum-v1", **small()).save(tmp_path / "base.zip")
     with pytest.raises(ValueError, match=f"has no episodic_memory.pt: it was not saved by {name}.save"):

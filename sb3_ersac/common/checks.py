@@ -68,6 +68,22 @@ def check_positive_int(name: str, value: Any) -> None:
         raise ValueError(f"{name} must be an integer of at least 1; got {value!r}.")
 
 
+def check_bool(name: str, value: Any) -> None:
+    """A switch must be a bool: ``"no"`` or ``"False"`` would read as True."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise TypeError(f"{name} must be True or False; got {value!r} ({type(value).__name__}).")
+
+
+def check_neighbors_fit(algo: str, n_neighbors: Any, buffer_size: int) -> None:
+    """K neighbours must fit in the memory, which holds at most ``buffer_size`` transitions."""
+    check_positive_int("n_neighbors", n_neighbors)
+    if n_neighbors > buffer_size:
+        raise ValueError(
+            f"{algo} got n_neighbors={n_neighbors} but buffer_size={buffer_size}: the episodic memory holds at most "
+            f"{buffer_size} transitions, so most neighbours would always be missing. Use n_neighbors <= buffer_size."
+        )
+
+
 def check_vec_normalize(algo: str, env: GymEnv | None) -> None:
     """Refuse observation normalisation: keys are computed on raw observations."""
     vec_normalize = unwrap_vec_normalize(env) if isinstance(env, VecEnv) else None

@@ -36,9 +36,12 @@ from stable_baselines3.common.utils import is_vectorized_observation
 
 from sb3_ersac.common.buffers import EpisodicReplayBuffer, restore_memory_of_loaded_buffer
 from sb3_ersac.common.checks import (
+    check_bool,
     check_box_spaces,
+    check_neighbors_fit,
     check_no_memory_override,
     check_off_policy_options,
+    check_positive_int,
     check_same_settings,
     check_vec_normalize,
     derives_from_contrib,
@@ -130,6 +133,8 @@ class EpisodicExpansion(OffPolicyAlgorithm):
         **base_kwargs: Any,
     ) -> None:
         name = type(self).__name__
+        check_bool("use_past_state", use_past_state)
+        check_positive_int("past_features_dim", past_features_dim)
         replay_buffer_class = base_kwargs.get("replay_buffer_class")
         check_off_policy_options(
             name,
@@ -145,6 +150,7 @@ class EpisodicExpansion(OffPolicyAlgorithm):
         base_kwargs["replay_buffer_class"] = replay_buffer_class or EpisodicReplayBuffer
         base_kwargs["_init_setup_model"] = False  # the base's: the model is set up below, with the memory
         super().__init__(policy, env, **base_kwargs)
+        check_neighbors_fit(name, n_neighbors, self.buffer_size)
         if isinstance(eta, (int, float)) and eta < 0:
             warnings.warn(
                 f"{name} got eta={eta}: a negative weight subtracts the neighbours' returns from the reward, which is "

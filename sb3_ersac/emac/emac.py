@@ -23,7 +23,14 @@ from stable_baselines3.td3.td3 import TD3
 from torch.nn import functional as F
 
 from sb3_ersac.common.buffers import restore_memory_of_loaded_buffer
-from sb3_ersac.common.checks import check_box_spaces, check_number, check_off_policy_options, check_same_settings
+from sb3_ersac.common.checks import (
+    check_bool,
+    check_box_spaces,
+    check_neighbors_fit,
+    check_number,
+    check_off_policy_options,
+    check_same_settings,
+)
 from sb3_ersac.emac.buffers import EMACReplayBuffer
 from sb3_ersac.emac.policies import MlpPolicy
 
@@ -175,6 +182,8 @@ class EMAC(TD3):
                 f"EMAC has one critic; got policy_kwargs n_critics={self.policy_kwargs['n_critics']!r}. "
                 "Remove n_critics (use TD3 for twin critics)."
             )
+        check_bool("include_self", include_self)
+        check_neighbors_fit("EMAC", n_neighbors, self.buffer_size)
         self.alpha = float(alpha)
         self.n_neighbors = n_neighbors
         self.key_dim = key_dim
