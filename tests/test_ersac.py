@@ -182,3 +182,27 @@ def test_a_features_extractor_of_the_users_is_refused_in_one_sentence():
     model = ERSAC("MlpPolicy", "Pendulum-v1", buffer_size=100, use_past_state=False,
                   policy_kwargs=dict(features_extractor_class=FlattenExtractor))  # fmt: skip
     assert isinstance(model.policy.actor.features_extractor, FlattenExtractor)
+
+
+class NaNAfter(gym.ObservationWrapper):
+    """Pendulum whose observations turn NaN from the ``start``-th step on."""
+
+    def __init__(self, env: gym.Env, start: int) -> None:
+        super().__init__(env)
+        self.start, self.steps = start, 0
+
+    def observation(self, observation):
+        self.steps += 1
+        return observation * np.nan if self.steps > self.start else observation
+
+
+@pytest.mark.parametrize("use_past_state", [True, False])
+def test_a_nan_observation_to_act_on_is_refused_naming_vec_check_nan(use_past_state):
+    """Defect: a NaN observation failed deep inside torch.distributions.Normal (and would poison the memory's keys)."""
+    settings = {**SMALL, "learning_starts": 20}
+    model = ERSAC("MlpPolicy", NaNAfter(gym.make("Pendulum-v1"), 30), use_past_state=use_past_state, **settings)
+    with pytest.raises(ValueError, match=r"ERSAC got an observation with NaN or inf values to act on.*VecCheckNan"):
+        model.predict(np.array([np.inf, 0.0, 0.0], dtype=np.float32))
+    model.predict(np.zeros((2, 3), dtype=np.float32))
+    with pytest.raises(ValueError, match="EpisodicReplayBuffer got an observation with NaN or inf values to store"):
+        model.learn(60)  # NaN from step 30: refused when stored, before anything samples or acts on it

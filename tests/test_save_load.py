@@ -129,3 +129,18 @@ def test_loading_a_stock_sac_zip_gets_one_sentence(tmp_path):
     SAC("MlpPolicy", "Pendulum-v1", buffer_size=100).save(tmp_path / "sac")
     with pytest.raises(ValueError, match=r"not saved by ERSAC\.save"):
         ERSAC.load(tmp_path / "sac.zip")
+
+
+def test_a_plain_sac_refuses_an_ersac_replay_buffer_in_one_sentence(tmp_path):
+    """Defect: SAC.load_replay_buffer(<ERSAC buffer>) trained on, and failed deep in torch (mat1 and mat2 shapes)."""
+    from stable_baselines3 import SAC
+
+    ersac = ERSAC("MlpPolicy", "Pendulum-v1", buffer_size=1000, learning_starts=50, seed=0)
+    ersac.learn(100).save_replay_buffer(tmp_path / "rb")
+    sac = SAC("MlpPolicy", "Pendulum-v1", buffer_size=1000, learning_starts=0, seed=0)
+    sac.load_replay_buffer(tmp_path / "rb.pkl")
+    with pytest.raises(ValueError, match=r"does not expand its observations .*ERSAC\.load_replay_buffer"):
+        sac.learn(5)
+    ersac = ERSAC("MlpPolicy", "Pendulum-v1", buffer_size=1000, learning_starts=0, seed=0)
+    ersac.load_replay_buffer(tmp_path / "rb.pkl")  # its own algorithm claims it
+    ersac.learn(5)

@@ -12,7 +12,7 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from stable_baselines3.common.vec_env import VecNormalize
 
-from sb3_ersac.common.checks import check_box_spaces, check_memory_usage
+from sb3_ersac.common.checks import check_box_spaces, check_finite_observation, check_memory_usage
 from sb3_ersac.common.memory import EpisodicMemory, Neighbors
 from sb3_ersac.common.past_block import PastBlockLayout
 from sb3_ersac.common.retrieval import EpisodicRetrieval
@@ -27,6 +27,16 @@ class MemoryReplayBuffer(ReplayBuffer):
     """
 
     memory: EpisodicMemory
+    # False once unpickled (SB3's load_replay_buffer) until the loading model's own load_replay_buffer claims it
+    _claimed = True
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._claimed = False
+
+    def claim(self) -> None:
+        """Mark an unpickled buffer as loaded by the algorithm it belongs to (its ``load_replay_buffer``)."""
+        self._claimed = True
 
     def set_memory(self, memory: EpisodicMemory) -> None:
         self.memory = memory
@@ -40,6 +50,8 @@ class MemoryReplayBuffer(ReplayBuffer):
         done: np.ndarray,
         infos: list[dict[str, Any]],
     ) -> None:
+        check_finite_observation(type(self).__name__, obs, "store")
+        check_finite_observation(type(self).__name__, next_obs, "store")
         row = self.pos
         super().add(obs, next_obs, action, reward, done, infos)
         n = self.n_envs
@@ -59,6 +71,7 @@ def restore_memory_of_loaded_buffer(model: Any, path: Any, buffer_class: type[Me
     if not isinstance(buffer, buffer_class):
         saved = f"not an {buffer_class.__name__} saved by {type(model).__name__}"
         raise ValueError(f"{path} holds a {type(buffer).__name__}, {saved}.")
+    buffer.claim()
     memory = buffer.memory
     if memory.device != th.device(model.device):  # SB3 moved the buffer's device; move the memory too
         buffer.set_memory(EpisodicMemory.from_state_dict(memory.state_dict(), model.device))  # starts new episodes
@@ -161,6 +174,12 @@ class EpisodicReplayBuffer(MemoryReplayBuffer):
 
     # ---------------------------------------------------------------- sampling
     def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None) -> ReplayBufferSamples:
+        if not self._claimed:
+            raise ValueError(
+                "This EpisodicReplayBuffer was loaded by the load_replay_buffer of an algorithm that does not expand "
+                "its observations (SAC, say), whose networks cannot read its expanded samples: load it with "
+                "ERSAC.load_replay_buffer, or that of the EpisodicExpansion algorithm that saved it."
+            )
         # Same random draws as ReplayBuffer._get_samples, so seeded runs match stock SAC.
         env_indices = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))
         raw_next_obs = self.next_observations[batch_inds, env_indices, :]

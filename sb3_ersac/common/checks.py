@@ -84,6 +84,17 @@ def check_neighbors_fit(algo: str, n_neighbors: Any, buffer_size: int) -> None:
         )
 
 
+def check_finite_observation(who: str, observation: Any, purpose: str = "act on") -> None:
+    """Refuse a NaN or infinite observation: as a memory key it would poison retrieval, and the networks would
+    fail deep inside torch."""
+    array = np.asarray(observation)
+    if array.dtype.kind in "fc" and not np.isfinite(array).all():
+        raise ValueError(
+            f"{who} got an observation with NaN or inf values to {purpose}, which would poison the episodic memory's "
+            "keys: find where it comes from with SB3's VecCheckNan wrapper (VecCheckNan(env, raise_exception=True))."
+        )
+
+
 def check_vec_normalize(algo: str, env: GymEnv | None) -> None:
     """Refuse observation normalisation: keys are computed on raw observations."""
     vec_normalize = unwrap_vec_normalize(env) if isinstance(env, VecEnv) else None

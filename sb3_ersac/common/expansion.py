@@ -38,6 +38,7 @@ from sb3_ersac.common.buffers import EpisodicReplayBuffer, restore_memory_of_loa
 from sb3_ersac.common.checks import (
     check_bool,
     check_box_spaces,
+    check_finite_observation,
     check_neighbors_fit,
     check_no_memory_override,
     check_off_policy_options,
@@ -263,6 +264,8 @@ class EpisodicExpansion(OffPolicyAlgorithm):
         deterministic: bool = False,
     ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
         """Get the action for an env observation, expanded with the episodic memory first."""
+        if not isinstance(observation, dict):  # a dict gets its own sentence from expand_observation
+            check_finite_observation(type(self).__name__, observation)
         if self.use_past_state:
             observation = self.expand_observation(observation)  # type: ignore[arg-type]
         return self.policy.predict(observation, state, episode_start, deterministic)
