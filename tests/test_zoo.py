@@ -28,7 +28,13 @@ from sb3_ersac.zoo import (  # noqa: E402
     TESTED_RL_ZOO3,
     hyperparams_dir,
     hyperparams_path,
+    open_storage,
     register,
+)
+from sb3_ersac.zoo.hyperparams_opt import (  # noqa: E402
+    EPISODIC_PARAMETERS,
+    convert_params,
+    samplers,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -124,6 +130,8 @@ def test_rl_zoo3_still_has_what_the_start_up_hook_patches():
     missing = [name for name in EXPERIMENT_MANAGER_ARGUMENTS if name not in parameters]
     if missing:
         moved(f"has no ExperimentManager.__init__ argument {', '.join(missing)}")
+    if not callable(getattr(ExperimentManager, "objective", None)):
+        moved("has no ExperimentManager.objective (the trial function that -params search_space wraps)")
 
 
 REGISTRY_PROBE = """
@@ -174,13 +182,13 @@ def test_experiment_manager_defaults_only_for_our_algorithms(tmp_path):
     assert manager("ersac", config="mine.yml").config == "mine.yml"  # the user's --conf-file wins
     assert manager("sac").config == str(rl_zoo3_dir / "hyperparams" / "sac.yml")  # stock default untouched
     tuned = manager("ersac", optimize_hyperparameters=True)
-    assert tuned.storage == f"sqlite:///{(tmp_path / 'logs' / 'ersac' / 'optuna.db').resolve()}"
+    assert tuned.storage == str((tmp_path / "logs" / "ersac" / "optuna.log").resolve())  # a journal file
     assert tuned.study_name == "ersac_Pendulum-v1_nconfig_eval1x5"  # n_timesteps 0: the config's budget
     mine = manager("ersac", optimize_hyperparameters=True, storage="postgresql://host/db", study_name="s")
     assert (mine.storage, mine.study_name) == ("postgresql://host/db", "s")
     with pytest.raises(ValueError, match="holds no -optimize study of ersac on Pendulum-v1"):
         manager("ersac", trial_id=3)
-    optuna.create_study(storage=tuned.storage, study_name=tuned.study_name)
+    optuna.create_study(storage=open_storage(tuned.storage), study_name=tuned.study_name)
     trained = manager("ersac", trial_id=3)  # --trial-id reads the one default study, whatever its budget
     assert (trained.storage, trained.study_name) == (tuned.storage, tuned.study_name)
     stock = manager("sac", optimize_hyperparameters=True)
@@ -289,38 +297,93 @@ def test_the_default_study_name_holds_the_tuning_budget(tmp_path):
         ExperimentManager(argparse.Namespace(), "ersac", "Pendulum-v1", str(tmp_path), storage=storage, trial_id=0)
 
 
-def test_optimize_two_trials_in_the_default_sqlite_study(installed, tmp_path):
+def test_search_space_is_taken_out_of_params_and_names_the_study(tmp_path):
+    from rl_zoo3.exp_manager import ExperimentManager
+
+    register()
+
+    def manager(hyperparams, optimize=True):
+        return ExperimentManager(
+            argparse.Namespace(), "ersac", "Pendulum-v1", str(tmp_path), optimize_hyperparameters=optimize,
+            n_timesteps=2000, n_evaluations=2, n_eval_episodes=3, hyperparams=hyperparams,
+        )  # fmt: skip
+
+    memory = manager({"search_space": "memory"})
+    assert memory.study_name == "ersac_Pendulum-v1_n2000_eval2x3_memory" and memory.custom_hyperparams is None
+    assert manager({"search_space": "full"}).study_name == "ersac_Pendulum-v1_n2000_eval2x3"
+    with_params = manager({"search_space": "memory", "learning_starts": 100})
+    assert with_params.study_name.startswith(memory.study_name + "_params")
+    assert with_params.custom_hyperparams == {"learning_starts": 100}  # the model never sees search_space
+    with pytest.raises(ValueError, match="search_space must be one of"):
+        manager({"search_space": "sac"})
+    with pytest.raises(ValueError, match="chooses what -optimize searches"):
+        manager({"search_space": "memory"}, optimize=False)
+
+
+@pytest.mark.parametrize("algo", ["ersac", "emac", "ertd3", "ertqc", "ercrossq"])
+def test_the_memory_space_samples_the_episodic_knobs_alone(algo):
+    from rl_zoo3.utils import ALGOS
+
+    register()
+    if algo not in ALGOS:
+        pytest.skip(f"{algo} needs sb3-contrib")
+    sampler = samplers({algo: ALGOS[algo]})[algo]
+    study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=100))
+    no_her = {"using_her_replay_buffer": False, "her_kwargs": {}}
+    for _ in range(6):
+        trial = study.ask()
+        trial.set_user_attr("search_space", "memory")
+        kwargs = sampler(trial, 1, 1, no_her)
+        assert trial.params and set(trial.params) <= set(EPISODIC_PARAMETERS) | {"auto_temperature"}, trial.params
+        assert convert_params(trial.params) == kwargs  # --trial-id builds the model the trial trained
+        ALGOS[algo]("MlpPolicy", "Pendulum-v1", buffer_size=200, **kwargs)  # every sample is a valid model
+    if algo == "ercrossq":
+        with pytest.raises(ValueError, match="rl-zoo3 has no search space for the base algorithm of ERCrossQ"):
+            sampler(study.ask(), 1, 1, no_her)
+    else:
+        trial = study.ask()
+        sampler(trial, 1, 1, no_her)
+        assert "learning_rate" in trial.params  # the full space, without the attribute
+
+
+def test_optimize_two_trials_in_the_default_journal_study(installed, tmp_path):
     python([*OPTIMIZE, "--n-trials", "2", "--seed", "0"], tmp_path)
-    storage = f"sqlite:///{tmp_path / 'logs' / 'ersac' / 'optuna.db'}"
+    storage = open_storage(str(tmp_path / "logs" / "ersac" / "optuna.log"))
     (study,) = optuna.get_all_study_names(storage)
     assert study.startswith("ersac_Pendulum-v1_n200_eval")
     trials = optuna.load_study(study_name=study, storage=storage).trials
     assert len(trials) == 2 and all(trial.state.is_finished() for trial in trials)
     for trial in trials:
         assert {"eta", "n_neighbors", "trajectory_length", "key_dim", "learning_rate", "batch_size_pow"} <= set(trial.params)
+        assert trial.user_attrs["search_space"] == "full"
 
 
-def test_two_workers_share_one_sqlite_study(installed, tmp_path):
-    storage = f"sqlite:///{tmp_path / 'shared.db'}"
-    # Create the study first (as `optuna create-study` would): two workers creating the schema at once can race.
-    optuna.create_study(storage=storage, study_name="shared", direction="maximize")
+def test_two_workers_share_one_journal_study_of_the_memory_alone(installed, tmp_path):
+    """Two processes on one journal file (what docs/rl-zoo3.md shows) add their trials to one study, each sampled from
+    the episodic knobs alone, SAC's settings left to the config."""
+    journal = tmp_path / "tuning" / "ersac.log"
     workers = [
         subprocess.Popen(
-            [sys.executable, *OPTIMIZE, "--n-trials", "1", "--storage", storage, "--study-name", "shared", "--seed", str(seed)]
-            + ["-f", f"logs_{seed}"],
+            [sys.executable, *OPTIMIZE, "-params", "learning_starts:190", "search_space:'memory'", "--n-trials", "2"]
+            + ["--storage", journal]
+            + ["--study-name", "shared", "--seed", str(seed), "-f", f"logs_{seed}"],
             cwd=tmp_path,
             env=CHILD_ENV,
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
             text=True,
         )
-        for seed in (1, 2)  # distinct seeds: with the same seed, TPE would propose the same first trial twice
+        for seed in (101, 102)  # distinct seeds: with the same seed, TPE would propose the same first trials twice
     ]
-    outputs = [worker.communicate(timeout=600)[0] for worker in workers]
+    outputs = [worker.communicate(timeout=900)[0] for worker in workers]
     assert [worker.returncode for worker in workers] == [0, 0], "\n".join(output[-3000:] for output in outputs)
-    trials = optuna.load_study(study_name="shared", storage=storage).trials
-    assert sorted(trial.number for trial in trials) == [0, 1]
+    trials = optuna.load_study(study_name="shared", storage=open_storage(str(journal))).trials
+    assert sorted(trial.number for trial in trials) == [0, 1, 2, 3]  # 2 + 2
     assert all(trial.state.is_finished() for trial in trials)
+    for trial in trials:
+        assert trial.user_attrs["search_space"] == "memory"
+        assert set(trial.params) <= set(EPISODIC_PARAMETERS) | {"auto_temperature"}, trial.params
+        assert {"eta", "n_neighbors", "trajectory_length", "key_dim", "past_features_dim"} <= set(trial.params)
 
 
 # --------------------------------------------------------------------------- packaged configs

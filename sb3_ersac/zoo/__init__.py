@@ -13,10 +13,12 @@ What changes in rl-zoo3, and only for sb3-ersac's algorithms:
 - their optuna samplers and converters (:mod:`sb3_ersac.zoo.hyperparams_opt`);
 - ``ExperimentManager``: with no ``--conf-file`` their config is sb3-ersac's packaged
   ``hyperparams/<algo>.yml``; with ``-optimize`` (or ``--trial-id``) and no ``--storage`` the study lives
-  in a local SQLite file, ``<log-folder>/<algo>/optuna.db``, named after the algorithm, the env and
-  the tuning budget (``<algo>_<env>_n<steps>_eval<n>x<episodes>``, plus a hash of ``-params``), so
-  trials trained with different budgets never share a study, unless ``--study-name`` is given;
-  ``--trial-id`` reads the one such study of its algorithm and env.
+  in a local optuna journal file, ``<log-folder>/<algo>/optuna.log`` (several worker processes may share it),
+  named after the algorithm, the env and the tuning budget (``<algo>_<env>_n<steps>_eval<n>x<episodes>``,
+  ``_memory`` for the memory-only space, plus a hash of ``-params``), so trials trained with different budgets
+  or spaces never share a study, unless ``--study-name`` is given; ``--trial-id`` reads the one such study of
+  its algorithm and env. ``-params "search_space:'memory'"`` (taken out of ``-params`` before the model sees
+  it) searches the episodic knobs alone (:mod:`sb3_ersac.zoo.hyperparams_opt`).
 
 A ``--conf-file``, ``--storage`` or ``--study-name`` given by the user always wins; stock algorithms
 (``sac``, ``td3``, ...) behave exactly as without sb3-ersac.
@@ -123,10 +125,23 @@ def algorithms() -> dict[str, type]:
 
 
 def default_storage(log_folder: str, algo: str) -> str:
-    """The local SQLite storage of ``-optimize`` when no ``--storage`` is given (the folder is created)."""
+    """The local optuna journal file of ``-optimize`` when no ``--storage`` is given (the folder is created):
+    rl-zoo3 opens a ``--storage`` ending in ``.log`` as a ``JournalStorage``, which several worker processes can
+    write at once."""
     folder = Path(log_folder, algo).resolve()
     folder.mkdir(parents=True, exist_ok=True)
-    return f"sqlite:///{folder / 'optuna.db'}"
+    return str(folder / "optuna.log")
+
+
+def open_storage(storage: str) -> Any:
+    """``storage`` as optuna takes it: a journal storage for a ``.log`` path (as rl-zoo3 reads ``--storage``),
+    the URL itself otherwise (``sqlite:///...``, ``postgresql://user:pass@host/db``)."""
+    from optuna.storages import JournalStorage
+    from optuna.storages.journal import JournalFileBackend
+
+    if storage.endswith(".log"):
+        return JournalStorage(JournalFileBackend(storage))
+    return storage
 
 
 def tuning_study_name(
@@ -136,14 +151,18 @@ def tuning_study_name(
     n_evaluations: int | None,
     n_eval_episodes: int | None,
     hyperparams: dict | None,
+    search_space: str = "full",
 ) -> str:
-    """The default ``-optimize`` study: one per budget, so trials trained with different budgets (``-n``,
-    ``--n-evaluations``, ``--eval-episodes``, ``-params``) are never compared. A budget left to rl-zoo3
-    (``n_timesteps <= 0``: the config's; ``None``: rl-zoo3's default) is named ``config`` / ``auto``."""
+    """The default ``-optimize`` study: one per budget and search space, so trials trained with different budgets
+    (``-n``, ``--n-evaluations``, ``--eval-episodes``, ``-params``) or sampled from different spaces are never
+    compared. A budget left to rl-zoo3 (``n_timesteps <= 0``: the config's; ``None``: rl-zoo3's default) is named
+    ``config`` / ``auto``."""
     steps = str(n_timesteps) if n_timesteps and n_timesteps > 0 else "config"
     evaluations = "auto" if n_evaluations is None else str(n_evaluations)
     episodes = "auto" if n_eval_episodes is None else str(n_eval_episodes)
     name = f"{algo}_{env_id}_n{steps}_eval{evaluations}x{episodes}"
+    if search_space != "full":
+        name += f"_{search_space}"
     if hyperparams:
         name += "_params" + hashlib.sha1(repr(sorted(hyperparams.items())).encode()).hexdigest()[:8]
     return name
@@ -155,7 +174,9 @@ def find_tuning_study(storage: str, algo: str, env_id: str) -> str:
     import optuna
 
     prefix = f"{algo}_{env_id}"
-    names = [name for name in optuna.get_all_study_names(storage) if name == prefix or name.startswith(prefix + "_n")]
+    names = [
+        name for name in optuna.get_all_study_names(open_storage(storage)) if name == prefix or name.startswith(prefix + "_n")
+    ]
     if len(names) == 1:
         return names[0]
     if not names:
@@ -198,7 +219,9 @@ def on_rl_zoo3_exp_manager(module: ModuleType) -> None:
         bound = signature.bind(self, *args, **kwargs)
         arguments = bound.arguments
         algo = arguments.get("algo")
+        search_space = None
         if algo in ZOO_ALGOS:
+            search_space = _take_search_space(arguments)
             if arguments.get("config") is None:
                 arguments["config"] = str(hyperparams_path(algo))
             # -optimize, or training with the parameters of a trial (--trial-id) of the default study
@@ -216,13 +239,54 @@ def on_rl_zoo3_exp_manager(module: ModuleType) -> None:
                         arguments.get("n_evaluations", defaults["n_evaluations"].default),
                         arguments.get("n_eval_episodes", defaults["n_eval_episodes"].default),
                         arguments.get("hyperparams"),
+                        search_space or "full",
                     )
                 elif arguments.get("study_name") is None:
                     arguments["study_name"] = find_tuning_study(arguments["storage"], algo, env_id)
         original(*bound.args, **bound.kwargs)
+        if search_space is not None:
+            _record_search_space(self, search_space)
 
     setattr(__init__, _PATCHED, True)
     manager.__init__ = __init__
+
+
+def _take_search_space(arguments: dict[str, Any]) -> str | None:
+    """Take ``search_space`` out of ``-params`` (the model has no such argument): the space of ``-optimize``, ``"full"``
+    unless given; None without ``-optimize``."""
+    from sb3_ersac.zoo.hyperparams_opt import SEARCH_SPACES
+
+    hyperparams = dict(arguments.get("hyperparams") or {})
+    given = "search_space" in hyperparams
+    space = hyperparams.pop("search_space", "full")
+    if given:
+        arguments["hyperparams"] = hyperparams or None
+    if not arguments.get("optimize_hyperparameters", False):
+        if given:
+            raise ValueError(
+                f"-params search_space:{space!r} chooses what -optimize searches; add -optimize, or leave it out."
+            )
+        return None
+    if space not in SEARCH_SPACES:
+        raise ValueError(
+            f"-params search_space must be one of {SEARCH_SPACES} (quoted, as -params evaluates it: "
+            f"\"search_space:'memory'\"); got {space!r}."
+        )
+    return str(space)
+
+
+def _record_search_space(manager: Any, space: str) -> None:
+    """Every trial of this manager records its space in the user attribute the samplers read."""
+    from sb3_ersac.zoo.hyperparams_opt import SEARCH_SPACE_ATTRIBUTE
+
+    objective = manager.objective
+
+    @functools.wraps(objective)
+    def objective_in_space(trial: Any) -> float:
+        trial.set_user_attr(SEARCH_SPACE_ATTRIBUTE, space)
+        return objective(trial)
+
+    manager.objective = objective_in_space  # study.optimize(self.objective) finds the instance's first
 
 
 def register() -> dict[str, type]:
