@@ -155,11 +155,13 @@ def test_importing_rl_zoo3_registers_ersac_and_leaves_stock_algorithms_alone(ins
     assert hooked["patched"] and hooked["same_dict"]
     ours = {"ersac", "emac", "ertd3", "ertqc", "ercrossq"}
     assert "ersac" not in stock["algos"] and not stock["patched"]
-    for algo, path in (("ertd3", "sb3_ersac.ertd3.ertd3.ERTD3"), ("ertqc", "sb3_ersac.ertqc.ertqc.ERTQC")):
+    for algo, path in (
+        ("ertd3", "sb3_ersac.ertd3.ertd3.ERTD3"),
+        ("ertqc", "sb3_ersac.ertqc.ertqc.ERTQC"),
+        ("ercrossq", "sb3_ersac.ercrossq.ercrossq.ERCrossQ"),  # its memory-only space (rl-zoo3 has no CrossQ space)
+    ):
         assert hooked["algos"][algo] == path
         assert hooked["samplers"][algo] == hooked["converters"][algo] == "sb3_ersac.zoo.hyperparams_opt"
-    # rl-zoo3 has no CrossQ search space to extend: ER-CrossQ trains, but has no -optimize sampler
-    assert hooked["algos"]["ercrossq"] == "sb3_ersac.ercrossq.ercrossq.ERCrossQ" and "ercrossq" not in hooked["samplers"]
     for key in ("algos", "samplers", "converters"):
         assert {k: v for k, v in hooked[key].items() if k not in ours} == stock[key]
     assert set(hooked["algos"]) - set(stock["algos"]) <= ours
