@@ -68,6 +68,33 @@ def check_positive_int(name: str, value: Any) -> None:
         raise ValueError(f"{name} must be an integer of at least 1; got {value!r}.")
 
 
+def check_bool(name: str, value: Any) -> None:
+    """A switch must be a bool: ``"no"`` or ``"False"`` would read as True."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise TypeError(f"{name} must be True or False; got {value!r} ({type(value).__name__}).")
+
+
+def check_neighbors_fit(algo: str, n_neighbors: Any, buffer_size: int) -> None:
+    """K neighbours must fit in the memory, which holds at most ``buffer_size`` transitions."""
+    check_positive_int("n_neighbors", n_neighbors)
+    if n_neighbors > buffer_size:
+        raise ValueError(
+            f"{algo} got n_neighbors={n_neighbors} but buffer_size={buffer_size}: the episodic memory holds at most "
+            f"{buffer_size} transitions, so most neighbours would always be missing. Use n_neighbors <= buffer_size."
+        )
+
+
+def check_finite_observation(who: str, observation: Any, purpose: str = "act on") -> None:
+    """Refuse a NaN or infinite observation: as a memory key it would poison retrieval, and the networks would
+    fail deep inside torch."""
+    array = np.asarray(observation)
+    if array.dtype.kind in "fc" and not np.isfinite(array).all():
+        raise ValueError(
+            f"{who} got an observation with NaN or inf values to {purpose}, which would poison the episodic memory's "
+            "keys: find where it comes from with SB3's VecCheckNan wrapper (VecCheckNan(env, raise_exception=True))."
+        )
+
+
 def check_vec_normalize(algo: str, env: GymEnv | None) -> None:
     """Refuse observation normalisation: keys are computed on raw observations."""
     vec_normalize = unwrap_vec_normalize(env) if isinstance(env, VecEnv) else None
@@ -95,14 +122,26 @@ def check_off_policy_options(
         )
 
 
-def check_no_memory_override(algo: str, names: tuple[str, ...], custom_objects: dict | None, kwargs: dict) -> None:
-    """``load`` must not override a setting the saved memory was built with: the two would disagree."""
-    for name in names:
-        if name in (custom_objects or {}) or name in kwargs:
-            raise ValueError(
-                f"{algo}.load cannot override {name!r}: the saved episodic memory was built with the saved value, "
-                f"and the model and its memory would disagree. Load without it, or train a new {algo} with that setting."
-            )
+def check_no_memory_override(
+    algo: str, names: tuple[str, ...], custom_objects: dict | None, kwargs: dict, saved: dict[str, Any]
+) -> None:
+    """``load`` must not change a setting the saved memory was built with: the two would disagree. A value equal to
+    the saved one (rl-zoo3's ``-i`` passes the config's settings to ``load``) changes nothing and passes."""
+    for source in (custom_objects or {}, kwargs):
+        for name in names:
+            if name in source and (name not in saved or not _same_value(source[name], saved[name])):
+                raise ValueError(
+                    f"{algo}.load cannot override {name!r} (saved {saved.get(name)!r}, given {source[name]!r}): the "
+                    "saved episodic memory was built with the saved value, and the model and its memory would "
+                    f"disagree. Load without it, or train a new {algo} with that setting."
+                )
+
+
+def _same_value(given: Any, saved: Any) -> bool:
+    # 1 and 1.0 are the same eta; True and 1 are not the same use_past_state
+    if isinstance(given, bool) or isinstance(saved, bool):
+        return type(given) is type(saved) and given == saved
+    return bool(given == saved)
 
 
 def check_same_settings(path: Any, saved: dict[str, Any], model: dict[str, Any]) -> None:

@@ -18,6 +18,7 @@ sentence that says why (:data:`SUPPORTED_BASES`).
 from __future__ import annotations
 
 import io
+import json
 import pathlib
 import warnings
 import zipfile
@@ -35,9 +36,13 @@ from stable_baselines3.common.utils import is_vectorized_observation
 
 from sb3_ersac.common.buffers import EpisodicReplayBuffer, restore_memory_of_loaded_buffer
 from sb3_ersac.common.checks import (
+    check_bool,
     check_box_spaces,
+    check_finite_observation,
+    check_neighbors_fit,
     check_no_memory_override,
     check_off_policy_options,
+    check_positive_int,
     check_same_settings,
     check_vec_normalize,
     derives_from_contrib,
@@ -129,6 +134,8 @@ class EpisodicExpansion(OffPolicyAlgorithm):
         **base_kwargs: Any,
     ) -> None:
         name = type(self).__name__
+        check_bool("use_past_state", use_past_state)
+        check_positive_int("past_features_dim", past_features_dim)
         replay_buffer_class = base_kwargs.get("replay_buffer_class")
         check_off_policy_options(
             name,
@@ -144,6 +151,7 @@ class EpisodicExpansion(OffPolicyAlgorithm):
         base_kwargs["replay_buffer_class"] = replay_buffer_class or EpisodicReplayBuffer
         base_kwargs["_init_setup_model"] = False  # the base's: the model is set up below, with the memory
         super().__init__(policy, env, **base_kwargs)
+        check_neighbors_fit(name, n_neighbors, self.buffer_size)
         if isinstance(eta, (int, float)) and eta < 0:
             warnings.warn(
                 f"{name} got eta={eta}: a negative weight subtracts the neighbours' returns from the reward, which is "
@@ -256,6 +264,8 @@ class EpisodicExpansion(OffPolicyAlgorithm):
         deterministic: bool = False,
     ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
         """Get the action for an env observation, expanded with the episodic memory first."""
+        if not isinstance(observation, dict):  # a dict gets its own sentence from expand_observation
+            check_finite_observation(type(self).__name__, observation)
         if self.use_past_state:
             observation = self.expand_observation(observation)  # type: ignore[arg-type]
         return self.policy.predict(observation, state, episode_start, deterministic)
@@ -318,8 +328,8 @@ class EpisodicExpansion(OffPolicyAlgorithm):
         """Load like SB3 and restore the saved episodic memory, so the model acts as before saving.
 
         The memory's settings (``eta``, ``n_neighbors``, ``key_dim``, ...) and ``buffer_size`` cannot be
-        overridden here, through ``custom_objects`` or keyword arguments: the saved memory has its own."""
-        check_no_memory_override(cls.__name__, MEMORY_SETTINGS, custom_objects, kwargs)
+        changed here, through ``custom_objects`` or keyword arguments: the saved memory has its own. Values equal to
+        the saved ones pass (rl-zoo3's ``-i`` hands the config's settings to ``load``)."""
         # Read the memory first: a zip without one (a stock SAC model, say) gets this sentence, not a TypeError
         with open_path(path, "r", verbose=0, suffix="zip") as file:
             with zipfile.ZipFile(file) as archive:
@@ -328,6 +338,9 @@ class EpisodicExpansion(OffPolicyAlgorithm):
                         f"{path} has no {MEMORY_FILE}: it was not saved by {cls.__name__}.save (a model of its base "
                         "algorithm, say), so it cannot act with a memory. Load it with the class that saved it."
                     )
+                # the memory settings are plain JSON values in SB3's "data" member
+                saved = json.loads(archive.read("data")) if "data" in archive.namelist() else {}
+                check_no_memory_override(cls.__name__, MEMORY_SETTINGS, custom_objects, kwargs, saved)
                 with archive.open(MEMORY_FILE) as member:
                     state = th.load(io.BytesIO(member.read()), map_location="cpu", weights_only=True)
             file.seek(0)
