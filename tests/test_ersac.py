@@ -1,5 +1,6 @@
 """ERSAC as an SB3 algorithm: reduction to SAC, real envs, VecNormalize, bad input."""
 
+import re
 import warnings
 
 import gymnasium as gym
@@ -10,10 +11,11 @@ from refused_spaces import DictObservation, ImageObservation
 from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, FlattenExtractor
 from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_ersac import ERSAC
-from sb3_ersac.ersac.policies import PastStateExtractor
+from sb3_ersac.ersac.policies import ERSACPolicy, PastStateExtractor
 
 SMALL = dict(learning_starts=100, batch_size=32, buffer_size=2000, policy_kwargs=dict(net_arch=[32, 32]))
 
@@ -164,11 +166,48 @@ def test_negative_eta_warns_and_tensorboard_runs_are_named_ersac(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["ERSAC_1"]
 
 
-def test_a_features_extractor_of_the_users_is_refused_in_one_sentence():
-    from stable_baselines3.common.torch_layers import FlattenExtractor
+def test_a_features_extractor_of_the_users_encodes_the_env_observation_beside_the_past_state_encoder():
+    class Doubled(BaseFeaturesExtractor):
+        def __init__(self, observation_space, scale: float = 2.0):
+            super().__init__(observation_space, features_dim=2 * observation_space.shape[0])
+            self.scale = scale
+            self.built_on = observation_space
 
-    with pytest.raises(ValueError, match="must be a PastStateExtractor"):
-        ERSAC("MlpPolicy", "Pendulum-v1", buffer_size=100, policy_kwargs=dict(features_extractor_class=FlattenExtractor))
+        def forward(self, observations):
+            return th.cat([observations, self.scale * observations], dim=1)
+
+    policy_kwargs = dict(features_extractor_class=Doubled, features_extractor_kwargs=dict(scale=3.0), net_arch=[8])
+    model = ERSAC("MlpPolicy", "Pendulum-v1", buffer_size=200, learning_starts=50, policy_kwargs=policy_kwargs, seed=0)
+    model.learn(60)
+    extractor = model.actor.features_extractor
+    assert isinstance(extractor, PastStateExtractor) and isinstance(extractor.observation_extractor, Doubled)
+    assert extractor.features_dim == 6 + model.past_features_dim
+    assert extractor.observation_extractor.built_on == gym.make("Pendulum-v1").observation_space
+    expanded = th.as_tensor(model.expand_observation(np.array([[0.5, -0.5, 1.0]], np.float32)))
+    state = expanded[:, :3]
+    features = extractor(expanded)
+    assert th.equal(features[:, :6], th.cat([state, 3.0 * state], dim=1))
+    assert th.equal(features[:, 6:], extractor.past_encoder(expanded))
+    with pytest.raises(ValueError, match="pass a subclass of SB3's BaseFeaturesExtractor"):
+        ERSAC("MlpPolicy", "Pendulum-v1", buffer_size=100, policy_kwargs=dict(features_extractor_class="mlp"))
     model = ERSAC("MlpPolicy", "Pendulum-v1", buffer_size=100, use_past_state=False,
                   policy_kwargs=dict(features_extractor_class=FlattenExtractor))  # fmt: skip
     assert isinstance(model.policy.actor.features_extractor, FlattenExtractor)
+
+
+def test_policy_predict_with_an_env_observation_names_the_two_ways_to_act(tmp_path):
+    model = ERSAC("MlpPolicy", "Pendulum-v1", buffer_size=200, learning_starts=10, seed=0)
+    model.learn(50)
+    observations = np.random.default_rng(0).normal(size=(4, 3)).astype(np.float32)
+    expected, _ = model.predict(observations, deterministic=True)
+    expanded = model.expand_observation(observations)
+    # a policy saved alone acts on the expanded observations a model with the memory makes, and only on those
+    model.policy.save(tmp_path / "policy")
+    for policy in (model.policy, ERSACPolicy.load(tmp_path / "policy")):
+        for wrong in (observations, observations[0]):
+            with pytest.raises(
+                ValueError, match=re.escape("model.predict(obs), or model.policy.predict(model.expand_observation(obs))")
+            ):
+                policy.predict(wrong)
+        actions, _ = policy.predict(expanded, deterministic=True)
+        np.testing.assert_array_equal(actions, expected)

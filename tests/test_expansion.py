@@ -87,6 +87,17 @@ def test_a_loaded_model_in_a_fresh_process_acts_identically(expanded, tmp_path):
 
 
 @pytest.mark.parametrize("expanded", [pair[0] for pair in PAIRS], ids=lambda cls: cls.__name__)
+def test_policy_predict_takes_the_expanded_observation_and_names_the_two_ways_to_act(expanded):
+    model = expanded("MlpPolicy", "Pendulum-v1", seed=0, **small())
+    model.learn(150)
+    observations = np.random.default_rng(0).normal(size=(4, 3)).astype(np.float32)
+    with pytest.raises(ValueError, match=r"model\.policy\.predict\(model\.expand_observation\(obs\)\)"):
+        model.policy.predict(observations)
+    actions, _ = model.policy.predict(model.expand_observation(observations), deterministic=True)
+    np.testing.assert_array_equal(actions, model.predict(observations, deterministic=True)[0])
+
+
+@pytest.mark.parametrize("expanded", [pair[0] for pair in PAIRS], ids=lambda cls: cls.__name__)
 def test_refusals_are_ersacs(expanded, tmp_path):
     name = expanded.__name__
     with pytest.raises(ValueError, match=f"{name} does not support n_steps=3"):

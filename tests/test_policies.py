@@ -18,7 +18,7 @@ def test_extractor_is_masked_mean_over_steps_then_weighted_sum_over_neighbours()
     for b in range(4):
         expected = th.zeros(8)
         for k in range(2):
-            valid = [extractor.step_encoder(steps[b, k, j]) for j in range(3) if mask[b, k, j]]
+            valid = [extractor.past_encoder.step_encoder(steps[b, k, j]) for j in range(3) if mask[b, k, j]]
             if valid:
                 expected += weights[b, k] * th.stack(valid).mean(0)
         assert th.allclose(features[b, 3:], expected, atol=1e-6)

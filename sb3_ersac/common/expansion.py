@@ -30,6 +30,7 @@ from stable_baselines3 import SAC, TD3
 from stable_baselines3.common.base_class import maybe_make_env
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.save_util import open_path
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, FlattenExtractor
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 from stable_baselines3.common.utils import is_vectorized_observation
 
@@ -201,32 +202,38 @@ class EpisodicExpansion(OffPolicyAlgorithm):
         if not self.use_past_state:
             super()._setup_model()
             return
-        extractor = self.policy_kwargs.get("features_extractor_class", PastStateExtractor)
-        if not (isinstance(extractor, type) and issubclass(extractor, PastStateExtractor)):
-            raise ValueError(
-                f"{name} builds its policy on the expanded state, whose features extractor must be a PastStateExtractor; "
-                f"got features_extractor_class={extractor!r}. Leave it out (use past_features_dim and net_arch), pass "
-                "a subclass of PastStateExtractor, or set use_past_state=False to use any extractor."
-            )
-        layout = self.retrieval.layout
-        self.policy_kwargs = {
-            "features_extractor_class": PastStateExtractor,
-            "features_extractor_kwargs": {
-                "obs_dim": layout.obs_dim,
-                "action_dim": layout.action_dim,
-                "n_neighbors": layout.n_neighbors,
-                "trajectory_length": layout.trajectory_length,
-                "past_features_dim": self.past_features_dim,
-            },
-            **self.policy_kwargs,
-        }
+        self.policy_kwargs = {**self.policy_kwargs, **self._past_state_extractor_kwargs()}
         # Only the policy sees s^e; SB3's env checks and the buffer keep the env's space.
         env_observation_space = self.observation_space
-        self.observation_space = layout.expanded_space()
+        self.observation_space = self.retrieval.layout.expanded_space()
         try:
             super()._setup_model()
         finally:
             self.observation_space = env_observation_space
+
+    def _past_state_extractor_kwargs(self) -> dict[str, Any]:
+        """The policy's ``features_extractor_class`` and ``_kwargs``: a :class:`PastStateExtractor` that composes
+        the user's extractor, if one is named, of the env observation with the past-state encoder."""
+        layout = self.retrieval.layout
+        extractor_kwargs: dict[str, Any] = {
+            "obs_dim": layout.obs_dim,
+            "action_dim": layout.action_dim,
+            "n_neighbors": layout.n_neighbors,
+            "trajectory_length": layout.trajectory_length,
+            "past_features_dim": self.past_features_dim,
+            "env_observation_space": self.observation_space,
+        }
+        extractor = self.policy_kwargs.get("features_extractor_class", FlattenExtractor)
+        user_kwargs = dict(self.policy_kwargs.get("features_extractor_kwargs") or {})
+        if not (isinstance(extractor, type) and issubclass(extractor, BaseFeaturesExtractor)):
+            raise ValueError(
+                f"{type(self).__name__} got features_extractor_class={extractor!r}; pass a subclass of SB3's "
+                "BaseFeaturesExtractor (it encodes the env observation, beside the past-state encoder)."
+            )
+        if issubclass(extractor, PastStateExtractor):  # a model saved with its composed extractor, or a subclass
+            return {"features_extractor_class": extractor, "features_extractor_kwargs": {**extractor_kwargs, **user_kwargs}}
+        extractor_kwargs.update(observation_extractor_class=extractor, observation_extractor_kwargs=user_kwargs)
+        return {"features_extractor_class": PastStateExtractor, "features_extractor_kwargs": extractor_kwargs}
 
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
         check_vec_normalize(type(self).__name__, env)
@@ -282,6 +289,9 @@ class EpisodicExpansion(OffPolicyAlgorithm):
 
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         super().train(gradient_steps, batch_size)
+        self._record_retrieval_statistics()
+
+    def _record_retrieval_statistics(self) -> None:
         for name, value in self.replay_buffer.pop_retrieval_stats().items():
             self.logger.record(f"{self.log_prefix}/{name}", value)
 

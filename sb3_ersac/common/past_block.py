@@ -5,18 +5,19 @@ The expanded observation ``s^e = [s ; s^p]`` is one flat vector, so that stock S
 
     [ s (obs_dim) | steps (K * d * (obs_dim + action_dim)) | mask (K * d) | weights (K) ]
 
-The buffer packs it, the policy's features extractor (:class:`PastStateExtractor`) unpacks and encodes it:
-this module is their contract.
+The buffer packs it, the policy's features extractor (:class:`PastStateExtractor`) unpacks and encodes it
+(:class:`PastStateEncoder`): this module is their contract.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, FlattenExtractor
 from torch import nn
 
 
@@ -57,11 +58,45 @@ class PastBlockLayout:
         return state, steps.reshape(batch, k, d, self.step_dim), mask.reshape(batch, k, d) > 0.5, weights
 
 
-class PastStateExtractor(BaseFeaturesExtractor):
-    """Features ``[s ; f(s^p)]`` of an expanded observation ``s^e = [s ; s^p]``.
+class PastStateEncoder(nn.Module):
+    """``f(s^p)``, the paper's feature network, on expanded observations ``s^e = [s ; s^p]``.
 
-    ``f``: a per-step MLP on ``[s_j ; a_j]`` of each neighbour's trajectory, a masked mean over
-    the d steps, then the sum over the K neighbours weighted by the retrieval weights.
+    A per-step MLP on ``[s_j ; a_j]`` of each neighbour's trajectory, a masked mean over the d steps, then the
+    sum over the K neighbours weighted by the retrieval weights; 0 for a block with no valid neighbour.
+
+    :param layout: the expanded observation's layout
+    :param features_dim: size of ``f(s^p)``
+    """
+
+    def __init__(self, layout: PastBlockLayout, features_dim: int) -> None:
+        super().__init__()
+        self.layout = layout
+        self.features_dim = features_dim
+        self.step_encoder = nn.Sequential(
+            nn.Linear(layout.step_dim, features_dim),
+            nn.ReLU(),
+            nn.Linear(features_dim, features_dim),
+            nn.ReLU(),
+        )
+
+    def forward(self, expanded: th.Tensor) -> th.Tensor:
+        _, steps, mask, weights = self.layout.unpack(expanded)
+        encoded = self.step_encoder(steps)  # (B, K, d, F)
+        step_mask = mask.to(encoded.dtype)
+        # masked mean over the d steps, then the weighted sum over the K neighbours, as one weighted
+        # sum (a product and a sum cost less than a batch of tiny matrix products, backward included)
+        coefficient = step_mask * (weights / step_mask.sum(2).clamp_min(1.0)).unsqueeze(-1)  # (B, K, d)
+        return (encoded * coefficient.unsqueeze(-1)).sum((1, 2))  # (B, F)
+
+
+class PastStateExtractor(BaseFeaturesExtractor):
+    """Features ``[g(s) ; f(s^p)]`` of an expanded observation ``s^e = [s ; s^p]``.
+
+    ``g`` is a features extractor of the env observation, SB3's ``FlattenExtractor`` (``g(s) = s``) unless the
+    user names another (``policy_kwargs=dict(features_extractor_class=...)``, built on the env's observation
+    space with the user's ``features_extractor_kwargs``); ``f`` is the
+    :class:`PastStateEncoder`. A BatchNorm or Dropout in ``g`` trains and switches between train and eval mode
+    as it does under SB3.
 
     :param observation_space: the expanded observation space
     :param obs_dim: size of the env's observation ``s``
@@ -69,6 +104,10 @@ class PastStateExtractor(BaseFeaturesExtractor):
     :param n_neighbors: K
     :param trajectory_length: d
     :param past_features_dim: size of ``f(s^p)``
+    :param observation_extractor_class: the features extractor ``g`` of the env observation
+    :param observation_extractor_kwargs: its keyword arguments
+    :param env_observation_space: the env's observation space, on which ``g`` is built (None: an unbounded
+        float32 Box of size ``obs_dim``)
     """
 
     def __init__(
@@ -79,28 +118,26 @@ class PastStateExtractor(BaseFeaturesExtractor):
         n_neighbors: int,
         trajectory_length: int,
         past_features_dim: int = 32,
+        observation_extractor_class: type[BaseFeaturesExtractor] = FlattenExtractor,
+        observation_extractor_kwargs: dict[str, Any] | None = None,
+        env_observation_space: spaces.Box | None = None,
     ) -> None:
-        super().__init__(observation_space, features_dim=obs_dim + past_features_dim)
-        self.layout = PastBlockLayout(obs_dim, action_dim, n_neighbors, trajectory_length)
-        if observation_space.shape != (obs_dim + self.layout.size,):
+        layout = PastBlockLayout(obs_dim, action_dim, n_neighbors, trajectory_length)
+        if observation_space.shape != (obs_dim + layout.size,):
             raise ValueError(
-                f"PastStateExtractor expects observations of size {obs_dim + self.layout.size}; "
+                f"PastStateExtractor expects observations of size {obs_dim + layout.size}; "
                 f"got {observation_space.shape}. Build it through ERSAC or another EpisodicExpansion algorithm, "
                 "which widens the space."
             )
-        self.step_encoder = nn.Sequential(
-            nn.Linear(self.layout.step_dim, past_features_dim),
-            nn.ReLU(),
-            nn.Linear(past_features_dim, past_features_dim),
-            nn.ReLU(),
-        )
+        env_space = env_observation_space
+        if env_space is None:
+            env_space = spaces.Box(-np.inf, np.inf, shape=(obs_dim,), dtype=np.float32)
+        observation_extractor = observation_extractor_class(env_space, **(observation_extractor_kwargs or {}))
+        super().__init__(observation_space, features_dim=observation_extractor.features_dim + past_features_dim)
+        self.layout = layout
+        self.observation_extractor = observation_extractor
+        self.past_encoder = PastStateEncoder(layout, past_features_dim)
 
     def forward(self, observations: th.Tensor) -> th.Tensor:
-        state, steps, mask, weights = self.layout.unpack(observations)
-        encoded = self.step_encoder(steps)  # (B, K, d, F)
-        step_mask = mask.to(state.dtype)
-        # masked mean over the d steps, then the weighted sum over the K neighbours, as one weighted
-        # sum (a product and a sum cost less than a batch of tiny matrix products, backward included)
-        coefficient = step_mask * (weights / step_mask.sum(2).clamp_min(1.0)).unsqueeze(-1)  # (B, K, d)
-        past = (encoded * coefficient.unsqueeze(-1)).sum((1, 2))  # (B, F); 0 with no valid neighbour
-        return th.cat([state, past], dim=1)
+        past = self.past_encoder(observations)
+        return th.cat([self.observation_extractor(observations[:, : self.layout.obs_dim]), past], dim=1)

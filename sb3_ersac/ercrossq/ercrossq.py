@@ -7,6 +7,7 @@ from typing import ClassVar
 from stable_baselines3.common.policies import BasePolicy
 
 from sb3_ersac.common.expansion import EpisodicExpansion
+from sb3_ersac.common.policies import ExpandedStatePolicy
 
 try:
     from sb3_contrib import CrossQ
@@ -14,7 +15,11 @@ try:
 except ImportError as error:  # the optional extra `contrib`
     raise ImportError(f"ERCrossQ needs sb3-contrib ({error}): pip install 'sb3-ersac[contrib]'.") from error
 
-__all__ = ["ERCrossQ"]
+__all__ = ["ERCrossQ", "ERCrossQPolicy"]
+
+
+class ERCrossQPolicy(ExpandedStatePolicy, CrossQPolicy):
+    """CrossQ's policy, built by ERCrossQ on the expanded observation space (``policy.predict`` takes ``s^e``)."""
 
 
 class ERCrossQ(EpisodicExpansion, CrossQ):
@@ -27,5 +32,5 @@ class ERCrossQ(EpisodicExpansion, CrossQ):
     and next states together, as it sees CrossQ's own.
     """
 
-    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": CrossQPolicy}
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": ERCrossQPolicy}
     log_prefix: ClassVar[str] = "ercrossq"

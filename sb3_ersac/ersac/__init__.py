@@ -1,4 +1,4 @@
 from sb3_ersac.ersac.ersac import ERSAC
-from sb3_ersac.ersac.policies import ERSACPolicy, MlpPolicy, PastStateExtractor
+from sb3_ersac.ersac.policies import ERSACPolicy, MlpPolicy, PastStateEncoder, PastStateExtractor
 
-__all__ = ["ERSAC", "ERSACPolicy", "MlpPolicy", "PastStateExtractor"]
+__all__ = ["ERSAC", "ERSACPolicy", "MlpPolicy", "PastStateEncoder", "PastStateExtractor"]

@@ -4,12 +4,13 @@ from __future__ import annotations
 
 from stable_baselines3.sac.policies import SACPolicy
 
-from sb3_ersac.common.past_block import PastStateExtractor
+from sb3_ersac.common.past_block import PastStateEncoder, PastStateExtractor
+from sb3_ersac.common.policies import ExpandedStatePolicy
 
-__all__ = ["ERSACPolicy", "MlpPolicy", "PastStateExtractor"]
+__all__ = ["ERSACPolicy", "MlpPolicy", "PastStateEncoder", "PastStateExtractor"]
 
 
-class ERSACPolicy(SACPolicy):
+class ERSACPolicy(ExpandedStatePolicy, SACPolicy):
     """SAC's actor-critic policy, built by ERSAC on the expanded observation space.
 
     ERSAC passes :class:`PastStateExtractor` as ``features_extractor_class``; with

@@ -9,8 +9,13 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.td3.policies import TD3Policy
 
 from sb3_ersac.common.expansion import EpisodicExpansion
+from sb3_ersac.common.policies import ExpandedStatePolicy
 
-__all__ = ["ERTD3"]
+__all__ = ["ERTD3", "ERTD3Policy"]
+
+
+class ERTD3Policy(ExpandedStatePolicy, TD3Policy):
+    """TD3's policy, built by ERTD3 on the expanded observation space (``policy.predict`` takes ``s^e``)."""
 
 
 class ERTD3(EpisodicExpansion, TD3):
@@ -21,5 +26,5 @@ class ERTD3(EpisodicExpansion, TD3):
     The packaged rl-zoo3 config ``ertd3.yml`` holds the paper's memory settings for a 100k-step budget.
     """
 
-    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": TD3Policy}
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": ERTD3Policy}
     log_prefix: ClassVar[str] = "ertd3"

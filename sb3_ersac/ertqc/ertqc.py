@@ -7,6 +7,7 @@ from typing import ClassVar
 from stable_baselines3.common.policies import BasePolicy
 
 from sb3_ersac.common.expansion import EpisodicExpansion
+from sb3_ersac.common.policies import ExpandedStatePolicy
 
 try:
     from sb3_contrib import TQC
@@ -14,7 +15,11 @@ try:
 except ImportError as error:  # the optional extra `contrib`
     raise ImportError(f"ERTQC needs sb3-contrib ({error}): pip install 'sb3-ersac[contrib]'.") from error
 
-__all__ = ["ERTQC"]
+__all__ = ["ERTQC", "ERTQCPolicy"]
+
+
+class ERTQCPolicy(ExpandedStatePolicy, TQCPolicy):
+    """TQC's policy, built by ERTQC on the expanded observation space (``policy.predict`` takes ``s^e``)."""
 
 
 class ERTQC(EpisodicExpansion, TQC):
@@ -26,5 +31,5 @@ class ERTQC(EpisodicExpansion, TQC):
     Needs ``pip install 'sb3-ersac[contrib]'``.
     """
 
-    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": TQCPolicy}
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": ERTQCPolicy}
     log_prefix: ClassVar[str] = "ertqc"
