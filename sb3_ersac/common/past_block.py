@@ -11,6 +11,8 @@ The buffer packs it, the policy's features extractor (:class:`PastStateExtractor
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
@@ -137,7 +139,24 @@ class PastStateExtractor(BaseFeaturesExtractor):
         self.layout = layout
         self.observation_extractor = observation_extractor
         self.past_encoder = PastStateEncoder(layout, past_features_dim)
+        self._given_past_features: th.Tensor | None = None
+
+    @contextmanager
+    def given_past_features(self, past_features: th.Tensor) -> Iterator[None]:
+        """Within the block, :meth:`forward` reads ``f(s^p)`` from ``past_features`` instead of computing it:
+        a training step computes the encoder once per batch and hands the result to every network call."""
+        self._given_past_features = past_features
+        try:
+            yield
+        finally:
+            self._given_past_features = None
 
     def forward(self, observations: th.Tensor) -> th.Tensor:
-        past = self.past_encoder(observations)
+        past = self._given_past_features
+        if past is None:
+            past = self.past_encoder(observations)
+        elif past.shape[0] != observations.shape[0]:
+            raise ValueError(
+                f"The given past-state features are for {past.shape[0]} observations, but {observations.shape[0]} came."
+            )
         return th.cat([self.observation_extractor(observations[:, : self.layout.obs_dim]), past], dim=1)

@@ -7,14 +7,19 @@ from __future__ import annotations
 
 from typing import Any, ClassVar
 
+import numpy as np
 import torch as th
 from stable_baselines3 import SAC
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.preprocessing import preprocess_obs
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
+from stable_baselines3.common.utils import polyak_update
+from torch.nn import functional as F
 
 from sb3_ersac.common.buffers import EpisodicReplayBuffer
 from sb3_ersac.common.expansion import MEMORY_FILE, MEMORY_SETTINGS, EpisodicExpansion
+from sb3_ersac.common.past_block import PastStateExtractor
 from sb3_ersac.ersac.policies import ERSACPolicy
 
 __all__ = ["ERSAC", "MEMORY_FILE", "MEMORY_SETTINGS"]
@@ -31,6 +36,10 @@ class ERSAC(EpisodicExpansion, SAC):
     retrieved with the state key ``P_s s``) and their short discounted returns are mixed into the
     reward (``r^e = r + eta * r^p``, retrieved with the state-action key ``P_sa [s; a]``). SAC's
     losses are unchanged. ``predict`` expands env observations with the same memory.
+
+    The past-state encoder is computed once per batch and shared by the actor and the critic
+    (:class:`~sb3_ersac.ersac.policies.ERSACPolicy`'s ``share_past_encoder``): the critic's loss trains it, the
+    actor reads it detached, so the actor's gradient reaches its own network and not the encoder.
 
     Defaults follow the paper (Table 2): ``learning_rate=1e-3``, ``buffer_size=100_000``,
     ``learning_starts=1000``, ``ent_coef="auto_0.1"``. ``model.observation_space`` stays the env's;
@@ -158,3 +167,92 @@ class ERSAC(EpisodicExpansion, SAC):
             seed=seed,
             device=device,
         )
+
+    def train(self, gradient_steps: int, batch_size: int = 64) -> None:
+        if not (self.use_past_state and self.policy.share_past_encoder):
+            super().train(gradient_steps, batch_size)
+            return
+        self._train_with_one_encoder_pass(gradient_steps, batch_size)
+        self._record_retrieval_statistics()
+
+    def _train_with_one_encoder_pass(self, gradient_steps: int, batch_size: int) -> None:
+        """SAC's ``train`` (the same losses, in the same order), with the past-state encoder ``f`` run once per
+        batch on ``[s^e_t ; s^e_{t+1}]``; every actor and critic call reads that result, and only the critic's
+        loss flows back into ``f``. The target critic runs its own copy of ``f`` on ``s^e_{t+1}``."""
+        self.policy.set_training_mode(True)
+        optimizers = [self.actor.optimizer, self.critic.optimizer]
+        if self.ent_coef_optimizer is not None:
+            optimizers += [self.ent_coef_optimizer]
+        self._update_learning_rate(optimizers)
+        actor_extractor, critic_extractor = self.actor.features_extractor, self.critic.features_extractor
+        assert isinstance(actor_extractor, PastStateExtractor) and isinstance(critic_extractor, PastStateExtractor)
+
+        ent_coef_losses, ent_coefs = [], []
+        actor_losses, critic_losses = [], []
+        for gradient_step in range(gradient_steps):
+            replay_data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
+            discounts = getattr(replay_data, "discounts", None)
+            discounts = discounts if discounts is not None else self.gamma
+            observations, next_observations = replay_data.observations, replay_data.next_observations
+            if self.use_sde:
+                self.actor.reset_noise()
+
+            # f(s^p_t), f(s^p_{t+1}): (B, F) each, one pass of the critic's encoder
+            expanded = preprocess_obs(th.cat([observations, next_observations]), self.policy.observation_space)
+            past, next_past = critic_extractor.past_encoder(expanded).chunk(2)
+            with actor_extractor.given_past_features(past.detach()):
+                actions_pi, log_prob = self.actor.action_log_prob(observations)
+            log_prob = log_prob.reshape(-1, 1)
+
+            ent_coef_loss = None
+            if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
+                ent_coef = th.exp(self.log_ent_coef.detach())
+                assert isinstance(self.target_entropy, float)
+                ent_coef_loss = -(self.log_ent_coef * (log_prob + self.target_entropy).detach()).mean()
+                ent_coef_losses.append(ent_coef_loss.item())
+            else:
+                ent_coef = self.ent_coef_tensor
+            ent_coefs.append(ent_coef.item())
+            if ent_coef_loss is not None and self.ent_coef_optimizer is not None:
+                self.ent_coef_optimizer.zero_grad()
+                ent_coef_loss.backward()
+                self.ent_coef_optimizer.step()
+
+            with th.no_grad():
+                with actor_extractor.given_past_features(next_past.detach()):
+                    next_actions, next_log_prob = self.actor.action_log_prob(next_observations)
+                next_q_values = th.cat(self.critic_target(next_observations, next_actions), dim=1)
+                next_q_values, _ = th.min(next_q_values, dim=1, keepdim=True)
+                next_q_values = next_q_values - ent_coef * next_log_prob.reshape(-1, 1)
+                target_q_values = replay_data.rewards + (1 - replay_data.dones) * discounts * next_q_values
+
+            with critic_extractor.given_past_features(past):
+                current_q_values = self.critic(observations, replay_data.actions)
+            critic_loss = 0.5 * sum(F.mse_loss(current_q, target_q_values) for current_q in current_q_values)
+            assert isinstance(critic_loss, th.Tensor)
+            critic_losses.append(critic_loss.item())
+            self.critic.optimizer.zero_grad()
+            critic_loss.backward()
+            self.critic.optimizer.step()
+
+            # the encoder's features from before the critic's step, detached: the actor's loss does not reach f
+            with critic_extractor.given_past_features(past.detach()):
+                q_values_pi = th.cat(self.critic(observations, actions_pi), dim=1)
+            min_qf_pi, _ = th.min(q_values_pi, dim=1, keepdim=True)
+            actor_loss = (ent_coef * log_prob - min_qf_pi).mean()
+            actor_losses.append(actor_loss.item())
+            self.actor.optimizer.zero_grad()
+            actor_loss.backward()
+            self.actor.optimizer.step()
+
+            if gradient_step % self.target_update_interval == 0:
+                polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
+                polyak_update(self.batch_norm_stats, self.batch_norm_stats_target, 1.0)
+
+        self._n_updates += gradient_steps
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        self.logger.record("train/ent_coef", np.mean(ent_coefs))
+        self.logger.record("train/actor_loss", np.mean(actor_losses))
+        self.logger.record("train/critic_loss", np.mean(critic_losses))
+        if len(ent_coef_losses) > 0:
+            self.logger.record("train/ent_coef_loss", np.mean(ent_coef_losses))
