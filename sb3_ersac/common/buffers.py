@@ -16,20 +16,62 @@ from sb3_ersac.common.checks import check_box_spaces, check_memory_usage
 from sb3_ersac.common.memory import EpisodicMemory, Neighbors
 from sb3_ersac.common.past_block import PastBlockLayout
 from sb3_ersac.common.retrieval import EpisodicRetrieval
+from sb3_ersac.common.transitions import EXTRA, READ
 
 
 class MemoryReplayBuffer(ReplayBuffer):
     """An SB3 ``ReplayBuffer`` that also writes each added transition to ``self.memory``, an
     :class:`EpisodicMemory` with the same rows and env columns (set by the subclass).
 
-    The memory gets the arrays as stored (raw, unnormalised): keys and returns never see
-    ``VecNormalize``.
+    The memory reads this buffer's own arrays (raw, unnormalised: keys and returns never see
+    ``VecNormalize``); nothing is stored twice.
     """
 
     memory: EpisodicMemory
 
+    def buffer_arrays(self) -> dict[str, np.ndarray]:
+        return {name: getattr(self, name) for name in (*READ, *EXTRA)}
+
     def set_memory(self, memory: EpisodicMemory) -> None:
+        """Use ``memory`` from now on, bound to this buffer's arrays. A memory that holds rows of its own (a
+        loaded model's) refills this buffer with them first, and the buffer goes on writing after them, so
+        training on after a load keeps every stored episode."""
+        self._adopt(memory)
         self.memory = memory
+
+    def _adopt(self, memory: EpisodicMemory) -> None:
+        transitions = memory.transitions
+        if not transitions.bound and memory.n_rows_written:
+            if (memory.capacity, memory.n_columns) != (self.buffer_size, self.n_envs):
+                raise ValueError(
+                    f"The memory has {memory.capacity} rows x {memory.n_columns} columns; this buffer has "
+                    f"{self.buffer_size} x {self.n_envs}. Relay it first (EpisodicMemory.relaid)."
+                )
+            rows = memory.n_rows_written
+            self.observations[:rows] = transitions.observations[:rows].reshape(self.observations[:rows].shape)
+            self.actions[:rows] = transitions.actions[:rows].reshape(self.actions[:rows].shape)
+            self.rewards[:rows] = transitions.rewards[:rows]
+            if transitions.next_observations is not None:
+                self.next_observations[:rows] = transitions.next_observations[:rows].reshape(
+                    self.next_observations[:rows].shape
+                )
+                self.dones[:rows] = transitions.dones[:rows]  # type: ignore[index]
+                self.timeouts[:rows] = transitions.timeouts[:rows]  # type: ignore[index]
+            else:  # saved without them: the next state is the successor's, an episode's last step a time-limit cut
+                flat = memory.episode.reshape(-1)
+                slots = np.arange(rows * self.n_envs)
+                successor = memory.successor_slots(slots)
+                follows = (flat[successor] == flat[slots]) & (
+                    memory.step.reshape(-1)[successor] == memory.step.reshape(-1)[slots] + 1
+                )
+                observations = self.observations.reshape(self.buffer_size * self.n_envs, -1)
+                next_flat = np.where(follows[:, None], observations[successor], observations[slots])
+                self.next_observations[:rows] = next_flat.reshape(self.next_observations[:rows].shape)
+                self.dones[:rows] = (~follows).reshape(rows, self.n_envs)
+                self.timeouts[:rows] = (~follows).reshape(rows, self.n_envs)
+            self.pos = memory.next_row
+            self.full = rows == self.buffer_size
+        memory.bind(self.buffer_arrays())
 
     def add(
         self,
@@ -42,28 +84,25 @@ class MemoryReplayBuffer(ReplayBuffer):
     ) -> None:
         row = self.pos
         super().add(obs, next_obs, action, reward, done, infos)
-        n = self.n_envs
         self.memory.write(
             row,
-            th.as_tensor(self.observations[row].reshape(n, -1)),
-            th.as_tensor(self.actions[row].reshape(n, -1)),
-            th.as_tensor(self.rewards[row]),
-            th.as_tensor(np.asarray(done, dtype=bool).reshape(n)),
+            self.observations[row],
+            self.actions[row],
+            self.rewards[row],
+            np.asarray(done, dtype=bool).reshape(self.n_envs),
         )
 
 
 def restore_memory_of_loaded_buffer(model: Any, path: Any, buffer_class: type[MemoryReplayBuffer]) -> None:
-    """After SB3's ``load_replay_buffer``: check the buffer's kind, put its memory on the model's device
-    and start new episodes with the next transitions (those open at save time are closed without a return)."""
+    """After SB3's ``load_replay_buffer``: check the buffer's kind and start new episodes with the next
+    transitions (those open at save time are closed without a return). The memory stays on the CPU, bound to
+    the loaded buffer's arrays (pickled once with them)."""
     buffer = model.replay_buffer
     if not isinstance(buffer, buffer_class):
         saved = f"not an {buffer_class.__name__} saved by {type(model).__name__}"
         raise ValueError(f"{path} holds a {type(buffer).__name__}, {saved}.")
-    memory = buffer.memory
-    if memory.device != th.device(model.device):  # SB3 moved the buffer's device; move the memory too
-        buffer.set_memory(EpisodicMemory.from_state_dict(memory.state_dict(), model.device))  # starts new episodes
-    else:
-        memory.start_new_episodes()
+    buffer.set_memory(buffer.memory)
+    buffer.memory.start_new_episodes()
 
 
 class EpisodicReplayBuffer(MemoryReplayBuffer):
@@ -78,7 +117,7 @@ class EpisodicReplayBuffer(MemoryReplayBuffer):
     :param buffer_size: Max number of transitions (and memory slots) per env column
     :param observation_space: Observation space of the env (flat ``Box``)
     :param action_space: Action space (``Box``)
-    :param device: PyTorch device of the samples and of the memory
+    :param device: PyTorch device of the samples (the memory and its search stay on the CPU, beside the arrays)
     :param n_envs: Number of parallel environments
     :param optimize_memory_usage: Not supported (the memory needs every ``next_obs``); must be False
     :param handle_timeout_termination: Treat time-limit truncation as non-terminal in the TD target
@@ -133,7 +172,7 @@ class EpisodicReplayBuffer(MemoryReplayBuffer):
         if retrieval is None:
             # SB3 keeps buffer_size // n_envs rows: the memory has the same rows, so successors and ring wraps agree.
             retrieval = EpisodicRetrieval.build(
-                self.buffer_size, n_envs, obs_dim, self.action_dim, key_dim, gamma, seed, self.device, use_neighbor_cache,
+                self.buffer_size, n_envs, obs_dim, self.action_dim, key_dim, gamma, seed, use_neighbor_cache,
                 eta=eta, n_neighbors=n_neighbors, trajectory_length=trajectory_length, return_horizon=return_horizon,
                 neighbor_weighting=neighbor_weighting, temperature=temperature, reward_key=reward_key,
                 use_past_state=use_past_state,
@@ -145,6 +184,7 @@ class EpisodicReplayBuffer(MemoryReplayBuffer):
                 f"states; this buffer needs {self.buffer_size} x {n_envs} of {obs_dim}-d. Build it for this buffer."
             )
         self.retrieval = retrieval
+        self._adopt(memory)
         self._stats: dict[str, float] = {}
         self._n_stats = 0
 
@@ -153,6 +193,7 @@ class EpisodicReplayBuffer(MemoryReplayBuffer):
         return self.retrieval.memory
 
     def set_memory(self, memory: EpisodicMemory) -> None:
+        self._adopt(memory)
         self.retrieval.memory = memory
 
     @property
@@ -165,42 +206,42 @@ class EpisodicReplayBuffer(MemoryReplayBuffer):
         env_indices = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))
         raw_next_obs = self.next_observations[batch_inds, env_indices, :]
         # a Box observation space: _normalize_obs gives back an array, never a dict
-        observations = self.to_torch(cast(np.ndarray, self._normalize_obs(self.observations[batch_inds, env_indices, :], env)))
-        next_observations = self.to_torch(cast(np.ndarray, self._normalize_obs(raw_next_obs, env)))
+        observations_np = cast(np.ndarray, self._normalize_obs(self.observations[batch_inds, env_indices, :], env))
+        next_observations_np = cast(np.ndarray, self._normalize_obs(raw_next_obs, env))
+        rewards_np = self._normalize_reward(self.rewards[batch_inds, env_indices].reshape(-1, 1), env)
+        observations, next_observations = self.to_torch(observations_np), self.to_torch(next_observations_np)
         actions = self.to_torch(self.actions[batch_inds, env_indices, :])
         dones = self.to_torch(
             (self.dones[batch_inds, env_indices] * (1 - self.timeouts[batch_inds, env_indices])).reshape(-1, 1)
         )
-        rewards = self.to_torch(self._normalize_reward(self.rewards[batch_inds, env_indices].reshape(-1, 1), env))
+        rewards = self.to_torch(rewards_np)
         retrieval = self.retrieval
         if not retrieval.needed:
             return ReplayBufferSamples(observations, actions, next_observations, dones, rewards)
 
         start = time.perf_counter()
         memory = retrieval.memory
-        slots = th.as_tensor(batch_inds * self.n_envs + env_indices, device=self.device)
+        slots = batch_inds * self.n_envs + env_indices
         episode, step = memory.slot_meta(slots)
         stats: dict[str, float] = {}
         state_neighbors = None
         if retrieval.use_past_state:
-            # s^p(s_t) excludes the slot itself and later; s^p(s_{t+1}) excludes step t+1 on.
-            raw_next = th.as_tensor(raw_next_obs, dtype=th.float32, device=self.device)
-            # The TD target multiplies every next-state term by (1 - done): a terminal next state
-            # is not searched and gets an all-masked block.
-            state_neighbors, next_neighbors = memory.slot_and_successor_neighbors(
-                slots, raw_next, needed=dones.squeeze(1) == 0
-            )
-            observations = retrieval.past_state(observations, state_neighbors, episode, step)
-            next_observations = retrieval.past_state(next_observations, next_neighbors, episode, step + 1)
+            # s^p(s_t) excludes the slot itself and later; s^p(s_{t+1}) excludes step t+1 on. The TD target
+            # multiplies every next-state term by (1 - done): a terminal next state is not searched and gets an
+            # all-masked block.
+            not_done = (self.dones[batch_inds, env_indices] * (1 - self.timeouts[batch_inds, env_indices])) == 0
+            state_neighbors, next_neighbors = memory.slot_and_successor_neighbors(slots, raw_next_obs, needed=not_done)
+            observations = self.to_torch(retrieval.past_state(observations_np, state_neighbors, episode, step))
+            next_observations = self.to_torch(retrieval.past_state(next_observations_np, next_neighbors, episode, step + 1))
             stats["neighbor_distance"], stats["valid_neighbors"] = self._distance_stats(state_neighbors)
         if retrieval.eta != 0:
             past_reward, reward_neighbors = retrieval.past_reward(slots, episode, step, state_neighbors, env)
             if state_neighbors is None:
                 stats["neighbor_distance"], stats["valid_neighbors"] = self._distance_stats(reward_neighbors)
-            stats["past_reward"] = past_reward.mean().item()
-            expanded_rewards = rewards + retrieval.eta * past_reward.unsqueeze(1)  # r^e = r + eta r^p
-            stats["reward_scale"] = (expanded_rewards.abs().mean() / rewards.abs().mean().clamp_min(1e-8)).item()
-            rewards = expanded_rewards
+            expanded = rewards_np[:, 0] + retrieval.eta * past_reward  # r^e = r + eta r^p
+            stats["past_reward"] = float(past_reward.mean())
+            stats["reward_scale"] = float(np.abs(expanded).mean() / max(float(np.abs(rewards_np).mean()), 1e-8))
+            rewards = self.to_torch(expanded.reshape(-1, 1).astype(np.float32))
         stats["retrieval_time_ms"] = (time.perf_counter() - start) * 1e3
         self._accumulate(stats)
         return ReplayBufferSamples(observations, actions, next_observations, dones, rewards)
@@ -214,8 +255,8 @@ class EpisodicReplayBuffer(MemoryReplayBuffer):
     @staticmethod
     def _distance_stats(neighbors: Neighbors) -> tuple[float, float]:
         valid = neighbors.valid
-        mean_distance = (neighbors.distance[valid].mean().item()) if bool(valid.any()) else float("nan")
-        return mean_distance, valid.float().mean().item()
+        mean_distance = float(neighbors.distance[valid].mean()) if valid.any() else float("nan")
+        return mean_distance, float(valid.mean())
 
     def _accumulate(self, stats: dict[str, float]) -> None:
         for name, value in stats.items():

@@ -178,7 +178,6 @@ class EpisodicExpansion(OffPolicyAlgorithm):
                 key_dim=self.key_dim,
                 gamma=self.gamma,
                 seed=self.seed,
-                device=self.device,
                 eta=self.eta,
                 n_neighbors=self.n_neighbors,
                 trajectory_length=self.trajectory_length,
@@ -342,11 +341,12 @@ class EpisodicExpansion(OffPolicyAlgorithm):
                 f"The saved memory holds {saved_size} transitions, but the loaded model has buffer_size="
                 f"{self.buffer_size}. Load with the saved buffer_size (do not override it)."
             )
-        memory = EpisodicMemory.from_state_dict(state, self.device)
+        memory = EpisodicMemory.from_state_dict(state)
         rows = self.replay_buffer.buffer_size
         if (memory.capacity, memory.n_columns) != (rows, self.n_envs):  # loaded for another n_envs
             memory = memory.relaid(rows, self.n_envs)
-        self.retrieval.memory = memory  # the buffer reads the same retrieval
+        # the saved rows refill the new buffer, which goes on writing after them; the retrieval reads it
+        self.replay_buffer.set_memory(memory)
 
     def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
         """Load a buffer saved by ``save_replay_buffer``, with its memory, which acting then uses too.

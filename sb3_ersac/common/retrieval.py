@@ -4,7 +4,8 @@ It holds the memory (storage, keys, lists, search), the layout of the past-state
 weighting. The algorithm builds it and hands it to its replay buffer: the buffer writes each stored
 transition to ``retrieval.memory`` and asks for the expanded state and reward of sampled transitions;
 ``predict``, the callbacks and save/load talk to the retrieval directly, never to the replay buffer.
-Plain torch and NumPy: no Stable-Baselines3 import except the ``VecNormalize`` type.
+NumPy on the CPU (the memory's kernels): no Stable-Baselines3 import except the ``VecNormalize`` type. The buffer
+moves its batch to the model's device as SB3 moves its own batches.
 """
 
 from __future__ import annotations
@@ -13,11 +14,10 @@ import math
 from typing import cast
 
 import numpy as np
-import torch as th
 from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_ersac.common.checks import check_number, check_positive_int
-from sb3_ersac.common.memory import WEIGHTINGS, EpisodicMemory, KeyName, Neighbors, neighbor_weights
+from sb3_ersac.common.memory import WEIGHTINGS, EpisodicMemory, KeyName, Neighbors
 from sb3_ersac.common.past_block import PastBlockLayout
 
 REWARD_KEYS = ("state_action", "state")
@@ -25,12 +25,17 @@ REWARD_KEYS = ("state_action", "state")
 RETRIEVAL_BUFFER_KWARGS = ("temperature", "use_neighbor_cache")
 
 
-def scale_returns_like_rewards(returns: th.Tensor, env: VecNormalize | None) -> th.Tensor:
+def reward_divisor(env: VecNormalize | None) -> float:
+    """What ``VecNormalize.normalize_reward`` divides rewards by (1 without reward normalisation)."""
+    if env is None or not env.norm_reward:
+        return 1.0
+    return math.sqrt(float(env.ret_rms.var) + env.epsilon)
+
+
+def scale_returns_like_rewards(returns: np.ndarray, env: VecNormalize | None) -> np.ndarray:
     """Returns in the units of SB3's normalised rewards: divided by the same running return std as
     ``VecNormalize.normalize_reward``, without its clip (a clip bounds one reward, not a sum of them)."""
-    if env is None or not env.norm_reward:
-        return returns
-    return returns / math.sqrt(float(env.ret_rms.var) + env.epsilon)
+    return returns / reward_divisor(env)
 
 
 class EpisodicRetrieval:
@@ -82,7 +87,6 @@ class EpisodicRetrieval:
         key_dim: int = 10,
         gamma: float = 0.99,
         seed: int | None = None,
-        device: th.device | str = "cpu",
         use_neighbor_cache: bool = True,
         eta: float = 0.5,
         n_neighbors: int = 2,
@@ -92,8 +96,8 @@ class EpisodicRetrieval:
     ) -> EpisodicRetrieval:
         """A retrieval over a new, empty memory of ``capacity`` rows x ``n_envs`` columns.
 
-        ``use_neighbor_cache`` keeps the per-slot neighbour lists (and search index) of the keys that
-        sampling needs; False searches every batch by brute force (the reference it is tested against).
+        ``use_neighbor_cache`` keeps the per-slot neighbour lists of the keys that sampling needs; False searches
+        every batch (the identity tests compare both).
         ``settings`` are the other arguments of :class:`EpisodicRetrieval`.
         """
         check_positive_int("key_dim", key_dim)
@@ -101,16 +105,16 @@ class EpisodicRetrieval:
         check_number("eta", eta)
         if seed is None:
             seed = int(np.random.default_rng().integers(2**31))
-        cached_keys: set[KeyName] = set()
-        if use_neighbor_cache:
-            if use_past_state:
-                cached_keys.add("state")
-            if eta != 0:
-                cached_keys.add(cast(KeyName, reward_key))
+        needed: set[KeyName] = set()
+        if use_past_state:
+            needed.add("state")
+        if eta != 0:
+            needed.add(cast(KeyName, reward_key))
+        key_names = tuple(sorted(needed)) or ("state",)  # act-time search needs one key even when nothing samples
+        cached_keys = tuple(sorted(needed)) if use_neighbor_cache else ()
         memory = EpisodicMemory(
-            capacity, n_envs, obs_dim, action_dim, key_dim, gamma, seed, device, int(n_neighbors),
-            tuple(sorted(cached_keys)),
-        )  # fmt: skip
+            capacity, n_envs, obs_dim, action_dim, key_dim, gamma, seed, int(n_neighbors), cached_keys, key_names
+        )
         return cls(memory, eta, n_neighbors, reward_key=reward_key, use_past_state=use_past_state, **settings)
 
     @property
@@ -120,34 +124,35 @@ class EpisodicRetrieval:
 
     # ---------------------------------------------------------------- sampling
     def past_state(
-        self, observations: th.Tensor, neighbors: Neighbors, episode: th.Tensor | None, from_step: th.Tensor | None
-    ) -> th.Tensor:
+        self,
+        observations: np.ndarray,
+        neighbors: Neighbors,
+        episode: np.ndarray | None,
+        from_step: np.ndarray | None,
+    ) -> np.ndarray:
         """``s^e = [s ; s^p]``: the neighbours' trajectories, cut where the query's episode reaches ``from_step``."""
-        trajectories = self.memory.trajectories(neighbors, self.trajectory_length, episode, from_step)
-        weights = neighbor_weights(neighbors.distance, neighbors.valid, self.neighbor_weighting, self.temperature)
-        assert trajectories.observations is not None and trajectories.actions is not None  # with_states
-        steps = th.cat([trajectories.observations, trajectories.actions], dim=-1)
-        return self.layout.pack(observations, steps, trajectories.mask, weights)
+        return self.memory.past_state(
+            observations, neighbors, self.trajectory_length, self.neighbor_weighting, self.temperature, episode, from_step
+        )
 
     def past_reward(
         self,
-        slots: th.Tensor,
-        episode: th.Tensor,
-        step: th.Tensor,
+        slots: np.ndarray,
+        episode: np.ndarray,
+        step: np.ndarray,
         state_neighbors: Neighbors | None,
         env: VecNormalize | None,
-    ) -> tuple[th.Tensor, Neighbors]:
+    ) -> tuple[np.ndarray, Neighbors]:
         """``r^p = sum_n w_n G_n`` over the reward neighbours of stored slots, in the units SAC sees."""
-        memory = self.memory
         if self.reward_key == "state" and state_neighbors is not None:
             neighbors = state_neighbors
         else:
-            neighbors = memory.slot_neighbors(slots, cast(KeyName, self.reward_key))
+            neighbors = self.memory.slot_neighbors(slots, cast(KeyName, self.reward_key))
         return self._weighted_returns(neighbors, episode, step, env), neighbors
 
     def _weighted_returns(
-        self, neighbors: Neighbors, episode: th.Tensor | None, step: th.Tensor | None, env: VecNormalize | None
-    ) -> th.Tensor:
+        self, neighbors: Neighbors, episode: np.ndarray | None, step: np.ndarray | None, env: VecNormalize | None
+    ) -> np.ndarray:
         """``sum_n w_n G_n``: the neighbours' returns over ``return_horizon``, cut where the query's episode
         reaches ``step``, weighted as the past-state block weights them."""
         memory = self.memory
@@ -156,23 +161,18 @@ class EpisodicRetrieval:
             returns, valid = memory.stored_returns(neighbors)
             returns = scale_returns_like_rewards(returns, env)
         else:
-            trajectories = memory.trajectories(neighbors, horizon, episode, step, with_states=False)
-            if env is not None and env.norm_reward:
-                # Normalise each neighbour reward as SB3 normalises the sampled ones.
-                normalized = env.normalize_reward(trajectories.rewards.cpu().numpy())
-                trajectories.rewards = th.as_tensor(normalized, dtype=th.float32, device=memory.device)
-            returns, valid = memory.discounted_returns(trajectories, horizon)
-        weights = neighbor_weights(neighbors.distance, valid, self.neighbor_weighting, self.temperature)
-        return (weights * returns).sum(dim=1)
+            clip = float(env.clip_reward) if env is not None and env.norm_reward else math.inf
+            returns, valid = memory.discounted_returns(neighbors, horizon, episode, step, reward_divisor(env), clip)
+        return memory.weighted_sum(returns, neighbors, valid, self.neighbor_weighting, self.temperature)
 
     # --------------------------------------------------------------- acting
     def expand_observations(self, observations: np.ndarray) -> np.ndarray:
         """Act-time ``s^e`` for env observations ``(n, obs_dim)`` (no exclusions: the memory never
         holds the current episode's future)."""
         memory = self.memory
-        obs = th.as_tensor(np.asarray(observations), dtype=th.float32, device=memory.device).reshape(-1, memory.obs_dim)
-        neighbors = memory.nearest_to_new_states(memory.state_key(obs), self.n_neighbors)
-        return self.past_state(obs, neighbors, None, None).cpu().numpy()
+        obs = np.asarray(observations, np.float32).reshape(-1, memory.obs_dim)
+        neighbors = memory.nearest(memory.state_key(obs), "state", self.n_neighbors)
+        return self.past_state(obs, neighbors, None, None)
 
     def past_reward_at(self, observations: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """``r^p`` of ``(s, a)`` pairs that are not in the memory, from the memory as it stands (no exclusions),
@@ -180,14 +180,13 @@ class EpisodicRetrieval:
 
         ``actions`` are the policy's scaled actions, as the replay buffer stores them."""
         memory = self.memory
-        obs = th.as_tensor(np.asarray(observations), dtype=th.float32, device=memory.device).reshape(-1, memory.obs_dim)
-        act = th.as_tensor(np.asarray(actions), dtype=th.float32, device=memory.device).reshape(-1, memory.action_dim)
+        obs = np.asarray(observations).reshape(-1, memory.obs_dim)
         if self.reward_key == "state":
             keys = memory.state_key(obs)
         else:
-            keys = memory.state_action_key(obs, act)
+            keys = memory.state_action_key(obs, np.asarray(actions).reshape(-1, memory.action_dim))
         neighbors = memory.nearest(keys, cast(KeyName, self.reward_key), self.n_neighbors)
-        return self._weighted_returns(neighbors, None, None, None).cpu().numpy().astype(np.float64)
+        return self._weighted_returns(neighbors, None, None, None)
 
 
 def retrieval_settings(retrieval: EpisodicRetrieval) -> dict:

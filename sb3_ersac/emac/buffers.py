@@ -12,7 +12,7 @@ from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_ersac.common.buffers import MemoryReplayBuffer
 from sb3_ersac.common.checks import check_box_spaces, check_memory_usage, check_number, check_positive_int
-from sb3_ersac.common.memory import EpisodicMemory, Neighbors, neighbor_weights
+from sb3_ersac.common.memory import EpisodicMemory, Neighbors
 from sb3_ersac.common.retrieval import scale_returns_like_rewards
 
 # Added to the shifted returns before the power, so the lowest-return slot keeps a small chance.
@@ -121,7 +121,7 @@ class EMACReplayBuffer(MemoryReplayBuffer):
         # Other slots needed per query: K - 1 next to the own slot, or K.
         self.n_others = self.n_neighbors - 1 if self.include_self else self.n_neighbors
         # SB3 keeps buffer_size // n_envs rows: the memory has the same rows, so ring wraps agree.
-        self.memory = EpisodicMemory(
+        memory = EpisodicMemory(
             self.buffer_size,
             n_envs,
             int(np.prod(self.obs_shape)),
@@ -129,10 +129,11 @@ class EMACReplayBuffer(MemoryReplayBuffer):
             key_dim,
             gamma,
             seed,
-            self.device,
             max(self.n_others, 1),
             ("state_action",) if self.n_others > 0 else (),
+            ("state_action",) if self.n_others > 0 else (),  # with no other neighbour, nothing is searched
         )
+        self.set_memory(memory)
         self._cdf: np.ndarray | None = None
         self._cdf_version: tuple | None = None
 
@@ -166,7 +167,7 @@ class EMACReplayBuffer(MemoryReplayBuffer):
         # get probability 0, so the table changes only when an episode ends or a slot is overwritten.
         version = (id(memory), memory.next_episode_id, self.pos if self.full else -1)
         if version != self._cdf_version:
-            returns = memory.episode_return[:, : self.n_envs].reshape(-1).double().cpu().numpy()
+            returns = memory.episode_return[:, : self.n_envs].reshape(-1).astype(np.float64)
             known = ~np.isnan(returns)
             if known.any():
                 priority = np.zeros_like(returns)
@@ -190,7 +191,7 @@ class EMACReplayBuffer(MemoryReplayBuffer):
             self._normalize_reward(self.rewards[batch_inds, env_indices].reshape(-1, 1), env),
         )
         observations, actions, next_observations, dones, rewards = map(self.to_torch, data)
-        slots = th.as_tensor(batch_inds * self.memory.n_columns + env_indices, device=self.device)
+        slots = batch_inds * self.memory.n_columns + env_indices
         values, valid = self.memory_values(slots)
         values = scale_returns_like_rewards(values, env)
         return EMACReplayBufferSamples(
@@ -200,29 +201,29 @@ class EMACReplayBuffer(MemoryReplayBuffer):
             dones,
             rewards,
             None,
-            values.unsqueeze(1),
-            valid.to(th.float32).unsqueeze(1),
+            self.to_torch(values.reshape(-1, 1).astype(np.float32)),
+            self.to_torch(valid.reshape(-1, 1).astype(np.float32)),
         )
 
     # ------------------------------------------------------------------ Q_mem
-    def neighbors(self, slots: th.Tensor) -> Neighbors:
+    def neighbors(self, slots: np.ndarray) -> Neighbors:
         """The neighbours whose returns make ``Q_mem`` for flat ``slots``: ``(B, n_neighbors)``."""
-        memory = self.memory
+        slots = np.asarray(slots, np.int64)
         parts = []
         if self.include_self:
-            ones = th.ones((slots.shape[0], 1), dtype=th.bool, device=memory.device)
-            parts.append(Neighbors(slots.view(-1, 1), th.zeros(ones.shape, device=memory.device), ones))
+            ones = np.ones((len(slots), 1), dtype=bool)
+            parts.append(Neighbors(slots.reshape(-1, 1), np.zeros(ones.shape), ones))
         if self.n_others > 0:
-            others = memory.slot_neighbors(slots, "state_action")
+            others = self.memory.slot_neighbors(slots, "state_action")
             k = self.n_others
             parts.append(Neighbors(others.index[:, :k], others.distance[:, :k], others.valid[:, :k]))
         return Neighbors(
-            index=th.cat([p.index for p in parts], dim=1),
-            distance=th.cat([p.distance for p in parts], dim=1),
-            valid=th.cat([p.valid for p in parts], dim=1),
+            index=np.concatenate([p.index for p in parts], axis=1),
+            distance=np.concatenate([p.distance for p in parts], axis=1),
+            valid=np.concatenate([p.valid for p in parts], axis=1),
         )
 
-    def memory_values(self, slots: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+    def memory_values(self, slots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``Q_mem = sum_n w_n G_n`` over the neighbours with a stored return, and whether any has one."""
         neighbors = self.neighbors(slots)
         returns, valid = self.memory.stored_returns(neighbors)
@@ -232,5 +233,5 @@ class EMACReplayBuffer(MemoryReplayBuffer):
             temperature = None
         else:
             temperature = float(self.temperature)
-        weights = neighbor_weights(neighbors.distance, valid, "softmin", temperature)
-        return (weights * returns).sum(dim=1), valid.any(dim=1)
+        values = self.memory.weighted_sum(returns, neighbors, valid, "softmin", temperature)
+        return values, valid.any(axis=1)
