@@ -1,6 +1,4 @@
-"""The search (sb3_ersac.common.knn) and the memory's lists against a float64 brute force."""
-
-import itertools
+"""The search (sb3_ersac.common.knn), the neighbour lists and the memory against a float64 brute force."""
 
 import numpy as np
 import pytest
@@ -9,15 +7,14 @@ from gymnasium import spaces
 from test_memory import fill_random
 
 from sb3_ersac import EpisodicReplayBuffer
-from sb3_ersac.common.knn import CellIndex, Exclusion, exact_distance, k_nearest, may_be_within
+from sb3_ersac.common import knn
+from sb3_ersac.common.knn import KeyTree
 from sb3_ersac.common.memory import EpisodicMemory
-
-SMALL_CELLS = {"cell_size": 8, "min_keys": 32, "probe": 2}  # cells from 32 keys on: the index is exercised
 
 
 def float64_knn(keys, query, k, eligible):
     """The K nearest in the float32 key space, distances in float64, ties by slot index."""
-    dist = np.sqrt(((keys.astype(np.float64) - query.astype(np.float64)) ** 2).sum(1))
+    dist = ((keys.astype(np.float64) - np.asarray(query, np.float64)) ** 2).sum(1)
     order = np.lexsort((np.arange(len(keys)), dist))
     return [i for i in order if eligible[i]][:k]
 
@@ -27,253 +24,174 @@ def walk(rng, n, dim, offset, step):
     return (offset + np.cumsum(rng.normal(scale=step, size=(n, dim)), axis=0)).astype(np.float32)
 
 
+def tree_over(keys, slots, one_by_one=True, ball=None):
+    tree = KeyTree(keys, ball)
+    if one_by_one:
+        for slot in slots:
+            tree.insert(int(slot))
+    else:
+        tree.rebuild(np.asarray(slots))
+    return tree
+
+
 @pytest.mark.parametrize("offset", [100.0, 1000.0])
-def test_choice_is_exact_far_from_the_origin(offset):
+@pytest.mark.parametrize("one_by_one", [True, False])
+def test_choice_is_exact_far_from_the_origin(offset, one_by_one):
     rng = np.random.default_rng(0)
-    keys = th.as_tensor(walk(rng, 3000, 10, offset, 0.01))
-    queries = keys[rng.integers(0, 3000, size=200)] + th.as_tensor(rng.normal(scale=0.005, size=(200, 10)), dtype=th.float32)
-    index, distance = k_nearest(keys, queries, th.arange(3000), 2)
+    keys = walk(rng, 3000, 10, offset, 0.01)
+    queries = keys[rng.integers(0, 3000, size=200)] + rng.normal(scale=0.005, size=(200, 10)).astype(np.float32)
+    tree = tree_over(keys, range(3000), one_by_one)
+    no_episode = np.full(3000, -1)
+    index, distance = tree.search(queries, 2, no_episode, np.zeros(3000, int))
     for b in range(200):
-        expected = float64_knn(keys.numpy(), queries[b].numpy(), 2, np.ones(3000, bool))
+        expected = float64_knn(keys, queries[b], 2, np.ones(3000, bool))
         assert index[b].tolist() == expected
-    cells = CellIndex(keys, cell_size=64, min_keys=256)
-    cells.update(th.arange(3000), 3000)
-    assert cells.active
-    found, found_distance = cells.search(queries[:1], 2)
-    assert th.equal(found, index[:1]) and th.equal(found_distance, distance[:1])
+        exact = np.sqrt(((keys[expected].astype(np.float64) - queries[b].astype(np.float64)) ** 2).sum(1))
+        np.testing.assert_array_equal(distance[b], exact)
 
 
-@pytest.mark.parametrize("offset", [0.0, 100.0, 1000.0])
-def test_screen_never_misses_a_key_within_the_limit(offset):
-    """The pending merge keeps only the rows the float64 screen passes: it must pass every pair whose exact
-    float32 distance is within the limit, also at the limit itself, far from the origin and for duplicates."""
-    rng = np.random.default_rng(3)
-    keys = th.as_tensor(walk(rng, 300, 10, offset, 0.01))
-    keys[100:110] = keys[50]  # duplicates: distance 0
-    queries = keys[rng.integers(0, 300, size=256)] + th.as_tensor(rng.normal(scale=0.003, size=(256, 10)), dtype=th.float32)
-    queries[:10] = keys[50]
-    exact = exact_distance(keys, th.arange(300).expand(256, 300), queries)
-    for limit in (exact.kthvalue(1, dim=1).values, exact.kthvalue(3, dim=1).values, exact.median(dim=1).values):
-        passed = may_be_within(queries, keys, limit)
-        assert passed[exact <= limit.unsqueeze(1)].all()
-        assert passed.float().mean() < 0.9  # and it screens: the limit excludes most keys
-    assert may_be_within(queries, keys, th.full((256,), float("inf"))).all()
-
-
-@pytest.mark.parametrize("offset", [100.0, 1000.0])
-@pytest.mark.parametrize("cached", [False, True])
-def test_memory_chooses_the_true_nearest_far_from_the_origin(offset, cached):
-    """Defect: 21-28% of queries got a neighbour outside the true K nearest with keys ~220 from the origin."""
-    rng = np.random.default_rng(5)
-    memory = EpisodicMemory(1500, 1, 10, 1, 10, seed=0, cached_keys=("state",) if cached else (), index_kwargs=SMALL_CELLS)
-    states = walk(rng, 1500, 10, offset, 0.01)
-    for t in range(1500):
-        memory.write(t, th.as_tensor(states[t : t + 1]), th.zeros(1, 1), th.zeros(1), th.tensor([t % 100 == 99]))
-    keys = memory.keys("state").numpy()
-    episode, step = (x.numpy() for x in memory.slot_meta(th.arange(1500)))
-    slots = rng.integers(0, 1500, size=100)
-    found = memory.slot_neighbors(th.as_tensor(slots), "state")
-    for b, slot in enumerate(slots):
-        eligible = ~((episode == episode[slot]) & (step >= step[slot]))
-        assert found.index[b].tolist() == float64_knn(keys, keys[slot], 2, eligible)
-
-
-@pytest.mark.parametrize("data", ["walk", "ties"])
-def test_spread_queries_reading_their_own_cells_equal_brute_force(data, monkeypatch):
-    """Spread queries whose first cells do not settle them read each its own needed cells' members
-    (not their union, which is most of the memory): the same neighbours and distances, bit for bit, as a
-    brute force, also far from the origin and where ties reach past the shortlist."""
-    rng = np.random.default_rng(7)
-    n = 4000
-    # ten walks far apart, each far from the origin: queries in one need none of the rest
-    keys = np.concatenate([walk(rng, n // 10, 10, 100.0 + 5 * i, 0.05) for i in range(10)])
-    if data == "ties":  # groups of 20 equal keys: more ties at the K-th than the shortlist holds
-        keys = keys[np.arange(n) - np.arange(n) % 20]
-    keys = th.as_tensor(keys)
-    episode, step = th.as_tensor(np.arange(n) // 40), th.as_tensor(np.arange(n) % 40)
-    cells = CellIndex(keys, cell_size=16, min_keys=64, probe=1)
-    cells.update(th.arange(n), n)
-    calls = []
-    own_cells = CellIndex._search_own_cells
-    monkeypatch.setattr(CellIndex, "_search_own_cells", lambda self, *args: calls.append(1) or own_cells(self, *args))
-    slots = th.as_tensor(rng.choice(n, 128, replace=False))
-    exclusion = Exclusion(episode, step, episode[slots], step[slots])
-    for k in (2, 5):
-        found = cells.search(keys[slots], k, exclusion)
-        reference = k_nearest(keys, keys[slots], th.arange(n), k, exclusion)
-        assert th.equal(found[0], reference[0]) and th.equal(found[1], reference[1])
-    assert calls, "the spread batch should read its own cells"
-    for b in range(0, 128, 8):
-        eligible = ~((episode == episode[slots[b]]) & (step >= step[slots[b]])).numpy()
-        assert found[0][b].tolist() == float64_knn(keys.numpy(), keys[slots[b]].numpy(), 5, eligible)
-
-
-@pytest.mark.parametrize("data", ["spread", "clustered", "ties"])
-def test_cell_search_equals_brute_force_with_exclusions(data):
+@pytest.mark.parametrize("data", ["spread", "clustered", "ties", "walk"])
+def test_search_equals_brute_force_with_exclusions_through_removals(data):
+    """Inserts, removals and rewrites in place (the ring's overwrites), then searches under exclusions."""
     rng = np.random.default_rng(1)
     n = 2000
     if data == "spread":
         keys = rng.normal(size=(n, 6)) * 3
     elif data == "clustered":
         keys = rng.normal(size=(20, 6))[rng.integers(0, 20, n)] * 10 + rng.normal(scale=0.05, size=(n, 6))
+    elif data == "walk":
+        keys = walk(rng, n, 6, 1000.0, 0.02)
     else:  # many exact duplicates: the choice among equals must be the lowest slot index on every path
         keys = rng.integers(0, 4, size=(n, 6)).astype(float)
-    keys = th.as_tensor(keys, dtype=th.float32)
-    episode = th.as_tensor(np.arange(n) // 50)
-    step = th.as_tensor(np.arange(n) % 50)
-    cells = CellIndex(keys, cell_size=32, min_keys=64, probe=2)
-    cells.update(th.arange(n), n)
-    slots = th.as_tensor(rng.integers(0, n, size=64))
-    exclusion = Exclusion(episode, step, episode[slots], step[slots])
-    for queries, ex in ((keys[slots], exclusion), (keys[slots[:1]] + 0.3, None)):
-        found = cells.search(queries, 3, ex)
-        reference = k_nearest(keys, queries, th.arange(n), 3, ex)
-        assert th.equal(found[0], reference[0]) and th.equal(found[1], reference[1])
-    found = cells.search(keys[slots], 3, exclusion)
-    for b in range(64):
-        eligible = ~((episode == episode[slots[b]]) & (step >= step[slots[b]])).numpy()
-        assert found[0][b].tolist() == float64_knn(keys.numpy(), keys[slots[b]].numpy(), 3, eligible)
+    keys = keys.astype(np.float32)
+    episode, step = np.arange(n) // 50, np.arange(n) % 50
+    tree = tree_over(keys, range(n))
+    removed = rng.choice(n, 300, replace=False)
+    for slot in removed[:150]:  # out of the tree
+        tree.remove(int(slot))
+    for slot in removed[150:]:  # rewritten: out, new key, back in
+        tree.remove(int(slot))
+        keys[slot] = keys[rng.integers(n)] + rng.normal(scale=0.01, size=6).astype(np.float32)
+        tree.insert(int(slot))
+    present = np.ones(n, bool)
+    present[removed[:150]] = False
+    assert tree.size == present.sum()
+    slots = rng.integers(0, n, size=64)
+    for k in (1, 3, 7):
+        index, _ = tree.search(keys[slots], k, episode, step, episode[slots], step[slots])
+        for b in range(64):
+            eligible = present & ~((episode == episode[slots[b]]) & (step >= step[slots[b]]))
+            assert index[b].tolist() == float64_knn(keys, keys[slots[b]], k, eligible)
 
 
-@pytest.mark.parametrize("data", ["walk", "plane", "clustered", "ties"])
-def test_a_cells_members_searched_together_equal_brute_force(data, monkeypatch):
-    """The bulk build searches each cell's members with cells chosen by one centre-to-centre row: the same
-    neighbours and distances, bit for bit, as a brute force (far from the origin, clustered, ties, exclusions)."""
-    rng = np.random.default_rng(11)
-    n = 3000
-    if data == "walk":
-        keys = walk(rng, n, 10, 100.0, 0.02)
-    elif data == "plane":  # in 2-d, a query at its cell's edge often has neighbours the centre's row would miss
-        keys = rng.uniform(size=(n, 2))
-    elif data == "clustered":
-        keys = rng.normal(size=(15, 10))[rng.integers(0, 15, n)] * 10 + rng.normal(scale=0.05, size=(n, 10))
-    else:
-        keys = rng.integers(0, 3, size=(n, 10)).astype(float)
-    keys = th.as_tensor(keys, dtype=th.float32)
-    episode, step = th.as_tensor(np.arange(n) // 60), th.as_tensor(np.arange(n) % 60)
-    cells = CellIndex(keys, cell_size=16, min_keys=64, probe=2)
-    cells.update(th.arange(n), n)
-    bounded = []
-    lower_bounds = CellIndex._lower_bounds
-    monkeypatch.setattr(CellIndex, "_lower_bounds", lambda self, *args: bounded.append(1) or lower_bounds(self, *args))
-    for cell in range(cells.members.shape[0]):
-        slots = cells.cell_members(cell)
-        if not slots.numel():
-            continue
-        exclusion = Exclusion(episode, step, episode[slots], step[slots])
-        found = cells.search_cell(cell, 5, exclusion)
-        reference = k_nearest(keys, keys[slots], th.arange(n), 5, exclusion)
-        assert th.equal(found[0], reference[0]) and th.equal(found[1], reference[1])
-    assert bounded, "some cells' first cells should not settle them: the query-by-query bounds must be exercised"
-
-
-def test_cells_fitted_in_two_levels_search_and_find_balls_exactly(monkeypatch):
-    """Past a number of cells the fit clusters in two levels (groups, then cells within each); a key's cell is
-    then not always its nearest centre's, and the search and the ball test must stay exact."""
-    monkeypatch.setattr("sb3_ersac.common.knn._TWO_LEVEL_CELLS", 8)
+def test_within_finds_every_ball_that_holds_the_query():
     rng = np.random.default_rng(5)
     n = 2000
-    keys = th.as_tensor(rng.normal(size=(30, 6))[rng.integers(0, 30, n)] * 4 + rng.normal(size=(n, 6)), dtype=th.float32)
-    episode, step = th.as_tensor(np.arange(n) // 40), th.as_tensor(np.arange(n) % 40)
-    ball = th.as_tensor(rng.uniform(0.1, 1.5, size=n), dtype=th.float32)
-    cells = CellIndex(keys, cell_size=8, min_keys=64, probe=2, ball_radius=ball)
-    cells.update(th.arange(n), n)
-    assert cells.active and cells.centres.shape[0] > 8
-    assert int(cells.count.sum()) == n and bool((cells.to_centre <= cells.radius[cells.cell_of] + 1e-6).all())
-    slots = th.as_tensor(rng.integers(0, n, size=96))
-    queries = keys[slots] + th.as_tensor(rng.normal(scale=0.2, size=(96, 6)), dtype=th.float32)
-    exclusion = Exclusion(episode, step, episode[slots], step[slots])
-    for batch in (queries, queries[:1]):
-        ex = exclusion.rows(th.arange(batch.shape[0]))
-        found, reference = cells.search(batch, 3, ex), k_nearest(keys, batch, th.arange(n), 3, ex)
-        assert th.equal(found[0], reference[0]) and th.equal(found[1], reference[1])
-    rows, inside, _ = cells.within(queries)
-    expected = th.nonzero(exact_distance(keys, th.arange(n).expand(96, n), queries) <= ball.unsqueeze(0))
-    assert sorted(zip(rows.tolist(), inside.tolist())) == sorted(map(tuple, expected.tolist()))
+    keys = (rng.normal(size=(30, 6))[rng.integers(0, 30, n)] * 4 + rng.normal(size=(n, 6))).astype(np.float32)
+    ball = rng.uniform(0.1, 1.5, size=n) ** 2
+    ball[:10] = np.inf  # a list with fewer entries than it can hold takes every key
+    tree = tree_over(keys, range(n), ball=ball)
+    queries = keys[rng.integers(0, n, size=50)] + rng.normal(scale=0.2, size=(50, 6)).astype(np.float32)
+    for shrink in (False, True):
+        for query in queries:
+            slots, squared = tree.within(query)
+            exact = ((keys.astype(np.float64) - query.astype(np.float64)) ** 2).sum(1)
+            assert sorted(slots.tolist()) == np.flatnonzero(exact <= ball).tolist()
+            np.testing.assert_array_equal(squared, exact[slots])
+        if not shrink:  # balls that shrink and grow, each change reported
+            for slot in rng.choice(n, 200, replace=False):
+                old = ball[slot]
+                ball[slot] = rng.uniform(0.05, 2.0) ** 2
+                tree.ball_changed(int(slot), old)
 
 
-@pytest.mark.parametrize("upkeep_block", [1, 16, 256])
-@pytest.mark.parametrize("n_columns", [1, 3])
+def test_tree_rebuilt_after_many_removals_still_exact(monkeypatch):
+    monkeypatch.setattr(knn, "_REBUILD_FLOOR", 0)
+    rng = np.random.default_rng(9)
+    n = 1500
+    keys = walk(rng, n, 4, 100.0, 0.05)
+    tree = tree_over(keys, range(n))
+    for slot in range(0, n, 2):
+        tree.remove(slot)
+    assert tree.needs_rebuild()  # removals leave the nodes: many more than a fresh build of what is left
+    tree.rebuild(np.arange(1, n, 2))
+    assert tree.size == n // 2 and not tree.needs_rebuild()
+    index, _ = tree.search(keys[:20], 3, np.full(n, -1), np.zeros(n, int))
+    present = np.arange(n) % 2 == 1
+    for b in range(20):
+        assert index[b].tolist() == float64_knn(keys, keys[b], 3, present)
+
+
+@pytest.mark.parametrize("offset", [100.0, 1000.0])
+@pytest.mark.parametrize("cached", [False, True])
+@pytest.mark.parametrize("n_columns", [1, 2, 3])
+def test_memory_chooses_the_true_nearest_far_from_the_origin(offset, cached, n_columns):
+    """Defect: 21-28% of queries got a neighbour outside the true K nearest with keys ~220 from the origin."""
+    rng = np.random.default_rng(5)
+    rows = 1500 // n_columns
+    memory = EpisodicMemory(rows, n_columns, 10, 1, 10, seed=0, cached_keys=("state",) if cached else ())
+    states = walk(rng, rows * n_columns, 10, offset, 0.01).reshape(rows, n_columns, 10)
+    for t in range(rows + 200):  # the ring wraps: 200 rows overwritten
+        ends = (t + np.arange(n_columns) * 17) % 100 == 99
+        memory.write(
+            t % rows, states[t % rows] + 0.001 * (t >= rows), np.zeros((n_columns, 1), np.float32), np.zeros(n_columns), ends
+        )
+    keys = memory.keys("state")
+    episode, step = memory.slot_meta(np.arange(memory.n_slots))
+    slots = rng.integers(0, memory.n_slots, size=100)
+    found = memory.slot_neighbors(slots, "state")
+    for b, slot in enumerate(slots):
+        eligible = ~((episode == episode[slot]) & (step >= step[slot]))
+        assert found.index[b].tolist() == float64_knn(keys, keys[slot], 2, eligible)
+    queries = keys[slots[:20]] + np.float32(0.003)
+    acting = memory.nearest(queries, "state", 2)
+    for b in range(20):
+        assert acting.index[b].tolist() == float64_knn(keys, queries[b], 2, np.ones(len(keys), bool))
+
+
+@pytest.mark.parametrize("offset", [0.0, 100.0, 1000.0])
+@pytest.mark.parametrize("n_columns", [1, 2, 3])
 @pytest.mark.parametrize("key", ["state", "state_action"])
-def test_lists_kept_through_the_index_equal_brute_force_through_overwrites(n_columns, key, upkeep_block):
-    """Also between catch-ups, where the lists miss the pending writes and name overwritten slots."""
+def test_lists_equal_brute_force_through_overwrites_and_episode_ends(n_columns, key, offset):
+    """After every few writes, the lists' K nearest are the brute force's, also with duplicated states (every
+    7th step rounded: ties at the lists' bounds) and the ring wrapped several times."""
     rng = np.random.default_rng(2)
-    cached = EpisodicMemory(
-        120, n_columns, 4, 2, 3, seed=1, n_neighbors=2, cached_keys=(key,), index_kwargs=SMALL_CELLS, upkeep_block=upkeep_block
-    )
-    brute = EpisodicMemory(120, n_columns, 4, 2, 3, seed=1)
-    for n_writes in (30, 120, 400):  # no cells yet, cells, cells refitted after the ring wrapped
-        state = rng.bit_generator.state
-        fill_random(cached, n_writes, rng, end_prob=0.05)
-        rng.bit_generator.state = state
-        fill_random(brute, n_writes, rng, end_prob=0.05)
-        slots = th.arange(cached.n_slots)
-        episode, step = brute.slot_meta(slots)
-        fast = cached.slot_neighbors(slots, key)
-        reference = brute.nearest(brute.keys(key), key, 2, episode, step)
-        assert th.equal(fast.index, reference.index) and th.equal(fast.valid, reference.valid)
-        assert th.equal(fast.distance, reference.distance)
-        queries = brute.keys(key)[:5] + 0.01
-        assert th.equal(cached.nearest(queries, key, 2).index, brute.nearest(queries, key, 2).index)
-    assert cached.indexes[key].active and cached.indexes[key].fits >= 2
+    cached = EpisodicMemory(120, n_columns, 4, 2, 3, seed=1, n_neighbors=2, cached_keys=("state", "state_action"))
+    states = walk(rng, 500 * n_columns, 4, offset, 0.05).reshape(500, n_columns, 4)
+    states[::7] = states[::7].round(0)
+    for t in range(500):
+        act = rng.uniform(-1, 1, size=(n_columns, 2)).astype(np.float32)
+        cached.write(t % 120, states[t], act, np.zeros(n_columns), rng.random(n_columns) < 0.05)
+        if t % 41 == 40 or t == 499:
+            slots = np.arange(cached.n_slots)
+            episode, step = cached.slot_meta(slots)
+            fast = cached.slot_neighbors(slots, key)
+            keys = cached.keys(key)
+            for s in slots:
+                eligible = ~((episode == episode[s]) & (step >= step[s]))
+                expected = float64_knn(keys, keys[s], 2, eligible)
+                assert fast.index[s][fast.valid[s]].tolist() == expected
+                exact = np.sqrt(((keys[expected].astype(np.float64) - keys[s].astype(np.float64)) ** 2).sum(1))
+                np.testing.assert_array_equal(fast.distance[s][fast.valid[s]], exact)
 
 
-@pytest.mark.parametrize("upkeep_block", [16, 256])
-@pytest.mark.parametrize("n_columns", [1, 3])
-def test_act_time_searches_kept_as_lists_equal_searched_lists(n_columns, upkeep_block):
-    """A write that stores the states just acted on keeps that search as their lists until the catch-up
-    settles them: reads in between, and the settled lists, equal those of a memory that searched them.
-    Duplicated states (every 7th step rounded) tie at the lists' bounds: a new slot as near as the bound
-    enters where its slot comes before the bound's (a defect until the lists kept their bound's slot)."""
-    rng = np.random.default_rng(4)
-    settings = dict(seed=1, cached_keys=("state", "state_action"), index_kwargs=SMALL_CELLS, upkeep_block=upkeep_block)
-    memories = [EpisodicMemory(120, n_columns, 4, 2, 3, **settings) for _ in range(2)]
-    acting, searching = memories
-    brute = EpisodicMemory(120, n_columns, 4, 2, 3, seed=1)
-    states = walk(rng, 400 * n_columns, 4, 50.0, 0.05).reshape(400, n_columns, 4)
-    states[::7] = states[::7].round(0)  # ties
-    kept = 0
-    for t in range(400):
-        obs = th.as_tensor(states[t])
-        act = th.as_tensor(rng.uniform(-1, 1, size=(n_columns, 2)), dtype=th.float32)
-        ends = th.as_tensor(rng.random(n_columns) < 0.05)
-        if rng.random() < 0.9:
-            found = acting.nearest_to_new_states(acting.state_key(obs), 2)
-            expected = brute.nearest(brute.state_key(obs), "state", 2)
-            assert th.equal(found.index, expected.index) and th.equal(found.distance, expected.distance)
-            if rng.random() < 0.1:  # another query before the write: nothing is kept
-                acting.nearest_to_new_states(acting.state_key(obs) + 1.0, 2)
-        for memory in memories + [brute]:
-            memory.write(t % 120, obs, act, th.zeros(n_columns), ends)
-        kept += int(acting._provisional.sum())
-        if t % 37 == 36 or t == 399:
-            slots = th.arange(brute.n_slots)
-            episode, step = brute.slot_meta(slots)
-            for key, memory in itertools.product(("state", "state_action"), memories):
-                fast = memory.slot_neighbors(slots, key)
-                reference = brute.nearest(brute.keys(key), key, 2, episode, step)
-                assert th.equal(fast.index, reference.index) and th.equal(fast.distance, reference.distance)
-    assert kept > 0
-    for memory in memories:
-        memory.catch_up()
-    for table in ("cache_index", "cache_distance", "cache_bound"):
-        for key in ("state", "state_action"):
-            assert th.equal(getattr(acting, table)[key], getattr(searching, table)[key])
-
-
-def test_bulk_build_equals_incremental_writes_with_cells():
+def test_bulk_build_equals_incremental_writes():
     rng = np.random.default_rng(3)
-    incremental = EpisodicMemory(200, 2, 3, 1, 3, n_neighbors=2, cached_keys=("state",), index_kwargs=SMALL_CELLS)
-    bulk = EpisodicMemory(200, 2, 3, 1, 3, n_neighbors=2, cached_keys=("state",), index_kwargs=SMALL_CELLS)
+    settings = dict(n_neighbors=2, cached_keys=("state", "state_action"))
+    incremental, bulk = EpisodicMemory(300, 2, 3, 1, 3, **settings), EpisodicMemory(300, 2, 3, 1, 3, **settings)
     state = rng.bit_generator.state
-    fill_random(incremental, 300, rng)
+    fill_random(incremental, 700, rng)
     rng.bit_generator.state = state
     with bulk.deferred_cache_updates():
-        fill_random(bulk, 300, rng)
-    slots = th.arange(bulk.n_slots)
-    assert bulk.indexes["state"].active
-    assert th.equal(incremental.slot_neighbors(slots, "state").index, bulk.slot_neighbors(slots, "state").index)
-    assert th.equal(incremental.slot_neighbors(slots, "state").distance, bulk.slot_neighbors(slots, "state").distance)
+        fill_random(bulk, 700, rng)
+    slots = np.arange(bulk.n_slots)
+    for key in ("state", "state_action"):
+        a, b = incremental.slot_neighbors(slots, key), bulk.slot_neighbors(slots, key)
+        assert np.array_equal(a.index, b.index) and np.array_equal(a.distance, b.distance)
+    fill_random(bulk, 50, rng)  # and writes go on from the built lists
+    episode, step = bulk.slot_meta(slots)
+    reference = bulk.trees["state"].search(bulk.keys("state"), 2, *bulk.slot_meta(np.arange(bulk.capacity * 2)), episode, step)
+    assert np.array_equal(bulk.slot_neighbors(slots, "state").index, np.where(reference[0] >= 0, reference[0], 0))
 
 
 @pytest.mark.parametrize("n_envs", [2, 3])
@@ -311,23 +229,3 @@ def test_act_time_weights_of_a_state_do_not_depend_on_the_batch():
     for b in range(4):
         alone = buffer.expand_observations(states[b : b + 1])
         np.testing.assert_allclose(alone[0], together[b], rtol=1e-6, atol=1e-7)
-
-
-def test_bulk_build_with_cells_then_without_equals_incremental_writes():
-    """Between the bulk build's threshold and min_keys, the build uses cells and then drops them."""
-    rng = np.random.default_rng(6)
-    no_cells = {"min_keys": 10_000}
-    incremental = EpisodicMemory(1100, 2, 3, 1, 3, n_neighbors=2, cached_keys=("state",), index_kwargs=no_cells)
-    bulk = EpisodicMemory(1100, 2, 3, 1, 3, n_neighbors=2, cached_keys=("state",), index_kwargs=no_cells)
-    state = rng.bit_generator.state
-    fill_random(incremental, 1100, rng)
-    rng.bit_generator.state = state
-    with bulk.deferred_cache_updates():
-        fill_random(bulk, 1100, rng)
-    assert bulk.n_slots == 2200 and not bulk.indexes["state"].active  # fitted for the build, then cleared
-    slots = th.arange(bulk.n_slots)
-    assert th.equal(incremental.slot_neighbors(slots, "state").index, bulk.slot_neighbors(slots, "state").index)
-    fill_random(bulk, 50, rng)  # and writes go on without cells
-    episode, step = bulk.slot_meta(slots)
-    reference = bulk.nearest(bulk.keys("state"), "state", 2, episode, step)
-    assert th.equal(bulk.slot_neighbors(slots, "state").index, reference.index)
