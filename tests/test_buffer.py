@@ -84,7 +84,7 @@ def test_sampled_rewards_are_r_plus_eta_times_past_reward(filled):
     obs = buffer.observations.reshape(-1, 3).astype(np.float64)
     act = buffer.actions.reshape(-1, 1).astype(np.float64)
     rew = buffer.rewards.reshape(-1).astype(np.float64)
-    sa_keys = np.concatenate([obs, act], 1) @ buffer.memory.state_action_projection.double().numpy()
+    sa_keys = np.concatenate([obs, act], 1) @ buffer.memory.state_action_projection.astype(np.float64)
 
     past_returns, distances = [], []
     for row, col in zip(rows, cols):
@@ -120,7 +120,7 @@ def test_expanded_observation_layout(filled):
 
     obs = buffer.observations.reshape(-1, 3).astype(np.float64)
     act = buffer.actions.reshape(-1, 1)
-    s_keys = obs @ buffer.memory.state_projection.double().numpy()
+    s_keys = obs @ buffer.memory.state_projection.astype(np.float64)
     for b, (row, col) in enumerate(zip(rows, cols)):
         q = row * 2 + col
         # s^p(s_t): state-key neighbours without the slot itself and its episode's future
@@ -132,7 +132,7 @@ def test_expanded_observation_layout(filled):
                 np.testing.assert_allclose(past_steps[b, k, j].numpy(), np.r_[obs[s], act[s]], rtol=1e-6)
         assert weights[b].sum().item() == pytest.approx(1.0, abs=1e-5)
         # s^p(s_{t+1}): exclusions start at step t+1, so the slot itself is eligible
-        next_key = buffer.next_observations[row, col].astype(np.float64) @ buffer.memory.state_projection.double().numpy()
+        next_key = buffer.next_observations[row, col].astype(np.float64) @ buffer.memory.state_projection.astype(np.float64)
         nbrs, _ = reference_neighbors(s_keys, labels, steps, next_key, labels[q], steps[q] + 1)
         for k, n in enumerate(nbrs):
             np.testing.assert_allclose(next_steps[b, k, 0, :3].numpy(), obs[n], rtol=1e-6)

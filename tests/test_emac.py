@@ -92,7 +92,7 @@ def test_monte_carlo_returns_are_written_at_episode_end_per_column(filled):
     assert (dones[:, 0] & ~truncated[:, 0]).any(), "column 0 should have terminal ends"
     assert truncated[:, 1].sum() >= 5, "column 1 should be cut by its time limit"
     expected, _, _ = hand_returns(rewards, dones)
-    stored = memory.episode_return[: len(rewards)].double().numpy()
+    stored = memory.episode_return[: len(rewards)].astype(np.float64)
     np.testing.assert_array_equal(np.isnan(stored), np.isnan(expected))  # open episodes: no return yet
     np.testing.assert_allclose(stored, expected, rtol=1e-5, atol=1e-4, equal_nan=True)
     # A truncated 7-step episode holds the partial return of its 7 rewards, nothing rolled forward.
@@ -106,7 +106,7 @@ def test_returns_appear_only_when_the_episode_ends():
     model, _rewards, dones, _ = collect(5)  # column 0: Hopper has not fallen yet (5 random steps)
     memory = model.replay_buffer.memory
     assert not dones[:, 0].any()
-    assert th.isnan(memory.episode_return[:5, 0]).all()
+    assert np.isnan(memory.episode_return[:5, 0]).all()
 
 
 # --------------------------------------------------------------------------- Q_mem
@@ -117,7 +117,7 @@ def brute_force_q_mem(model, rewards, dones, slots, include_self, temperature):
     n_rows, n_cols = rewards.shape
     returns, episode, step = (a.reshape(-1) for a in hand_returns(rewards, dones))
     sa = np.concatenate([buffer.observations[:n_rows], buffer.actions[:n_rows]], axis=-1).reshape(n_rows * n_cols, -1)
-    keys = sa.astype(np.float64) @ buffer.memory.state_action_projection.double().numpy()
+    keys = sa.astype(np.float64) @ buffer.memory.state_action_projection.astype(np.float64)
     k = buffer.n_neighbors
     index, distance = [], []
     for slot in slots:
@@ -145,11 +145,11 @@ def test_q_mem_matches_a_numpy_brute_force(include_self, temperature, n_neighbor
     model, rewards, dones, _ = collect(120, include_self=include_self, temperature=temperature, n_neighbors=n_neighbors)
     buffer = model.replay_buffer
     slots = np.random.default_rng(0).choice(rewards.size, size=64, replace=False)
-    values, valid = buffer.memory_values(th.as_tensor(slots))
+    values, valid = buffer.memory_values(slots)
     expected, expected_valid, expected_index = brute_force_q_mem(model, rewards, dones, slots, include_self, temperature)
-    np.testing.assert_array_equal(buffer.neighbors(th.as_tensor(slots)).index.numpy(), expected_index)
-    np.testing.assert_array_equal(valid.numpy(), expected_valid)
-    np.testing.assert_allclose(values.numpy(), expected, rtol=1e-4, atol=1e-4)
+    np.testing.assert_array_equal(buffer.neighbors(slots).index, expected_index)
+    np.testing.assert_array_equal(valid, expected_valid)
+    np.testing.assert_allclose(values, expected, rtol=1e-4, atol=1e-4)
     # Rows of the open episodes exist in the batch and some of them still have a memory value from neighbours.
     open_rows = np.isnan(hand_returns(rewards, dones)[0].reshape(-1)[slots])
     assert open_rows.any()
@@ -163,10 +163,10 @@ def test_sample_carries_q_mem_of_the_sampled_slots(filled):
     np.random.seed(1)
     rows = np.random.randint(0, buffer.pos, size=16)
     columns = np.random.randint(0, 2, size=16)
-    values, valid = buffer.memory_values(th.as_tensor(rows * 2 + columns))
+    values, valid = buffer.memory_values(rows * 2 + columns)
     assert batch.memory_values.shape == (16, 1) and batch.memory_valid.shape == (16, 1)
-    th.testing.assert_close(batch.memory_values.squeeze(1), values)
-    th.testing.assert_close(batch.memory_valid.squeeze(1), valid.float())
+    np.testing.assert_allclose(batch.memory_values.squeeze(1).numpy(), values, rtol=1e-6)
+    np.testing.assert_array_equal(batch.memory_valid.squeeze(1).numpy(), valid)
     th.testing.assert_close(batch.observations, th.as_tensor(buffer.observations[rows, columns]))
 
 
@@ -271,8 +271,8 @@ def test_prioritised_sample_returns_the_drawn_slots():
     np.random.seed(4)
     batch = buffer.sample(32)
     th.testing.assert_close(batch.observations, th.as_tensor(buffer.observations[slots // 2, slots % 2]))
-    values, _ = buffer.memory_values(th.as_tensor(slots))
-    th.testing.assert_close(batch.memory_values.squeeze(1), values)
+    values, _ = buffer.memory_values(slots)
+    np.testing.assert_allclose(batch.memory_values.squeeze(1).numpy(), values, rtol=1e-6)
 
 
 def test_prioritised_training_runs_with_two_envs():
@@ -369,9 +369,11 @@ def test_replay_buffer_round_trip_keeps_the_memory_and_training_resumes(trained,
     loaded.load_replay_buffer(tmp_path / "buffer.pkl")
     original, restored = model.replay_buffer, loaded.replay_buffer
     np.testing.assert_array_equal(original.observations, restored.observations)
-    for name in ("state_action_keys", "episode", "step", "episode_return", "rewards", "state_action_projection"):
-        th.testing.assert_close(getattr(restored.memory, name), getattr(original.memory, name), rtol=0, atol=0, equal_nan=True)
-    assert th.equal(original.memory.cache_index["state_action"], restored.memory.cache_index["state_action"])
+    for name in ("episode", "step", "episode_return", "rewards", "state_action_projection"):
+        np.testing.assert_array_equal(getattr(restored.memory, name), getattr(original.memory, name))
+    np.testing.assert_array_equal(restored.memory.keys("state_action"), original.memory.keys("state_action"))
+    assert restored.memory.rewards is restored.rewards  # the memory reads the loaded buffer's own arrays
+    assert np.array_equal(original.memory.lists["state_action"].index, restored.memory.lists["state_action"].index)
     np.testing.assert_array_equal(original.priorities(), restored.priorities())
     np.random.seed(0)
     before = original.sample(32)
@@ -380,12 +382,12 @@ def test_replay_buffer_round_trip_keeps_the_memory_and_training_resumes(trained,
     for field in ("observations", "rewards", "memory_values", "memory_valid"):
         assert th.equal(getattr(before, field), getattr(after, field)), field
     # Pendulum-v1 episodes are 200 steps: the one open at save time never gets a return after loading.
-    open_at_save = th.isnan(restored.memory.episode_return[:500, 0])
+    open_at_save = np.isnan(restored.memory.episode_return[:500, 0])
     assert open_at_save.sum() == 100
     loaded.learn(200, reset_num_timesteps=False)
     assert loaded.num_timesteps == 700 and restored.memory.n_slots == 700
-    assert th.isnan(restored.memory.episode_return[:500, 0][open_at_save]).all()
-    assert not th.isnan(restored.memory.episode_return[500:600, 0]).any()  # a new episode ended at step 600
+    assert np.isnan(restored.memory.episode_return[:500, 0][open_at_save]).all()
+    assert not np.isnan(restored.memory.episode_return[500:600, 0]).any()  # a new episode ended at step 600
 
 
 # --------------------------------------------------------------------------- bad input

@@ -103,10 +103,10 @@ def test_predict_with_an_empty_memory_warns_once():
 
 
 @pytest.mark.skipif(not th.cuda.is_available(), reason="needs a CUDA GPU")
-def test_memory_and_networks_run_on_cuda():
+def test_networks_run_on_cuda_and_the_memory_beside_the_buffer():
     model = ERSAC("MlpPolicy", "Pendulum-v1", device="cuda", **SMALL)
     model.learn(200)
-    assert model.replay_buffer.memory.state_keys.device.type == "cuda"
+    assert isinstance(model.replay_buffer.memory.keys("state"), np.ndarray)  # the search stays on the CPU
     assert model.replay_buffer.sample(8).observations.device.type == "cuda"
 
 

@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+import zipfile
 
 import gymnasium as gym
 import numpy as np
@@ -86,8 +87,11 @@ def test_replay_buffer_round_trip_and_resume(trained, tmp_path):
     original, restored = model.replay_buffer, loaded.replay_buffer
     np.testing.assert_array_equal(original.observations, restored.observations)
     np.testing.assert_array_equal(original.rewards, restored.rewards)
-    for name in ("state_keys", "state_action_keys", "episode", "step", "observations"):
-        assert th.equal(getattr(original.memory, name), getattr(restored.memory, name)), name
+    for key in ("state", "state_action"):
+        np.testing.assert_array_equal(original.memory.keys(key), restored.memory.keys(key))
+    for name in ("episode", "step", "observations"):
+        np.testing.assert_array_equal(getattr(original.memory, name), getattr(restored.memory, name))
+    assert restored.memory.observations is restored.observations  # pickled once, with the buffer
     assert restored.pos == original.pos
     loaded.learn(200, reset_num_timesteps=False)
     assert loaded.num_timesteps == 600
@@ -120,3 +124,36 @@ def test_loading_a_stock_sac_zip_gets_one_sentence(tmp_path):
     SAC("MlpPolicy", "Pendulum-v1", buffer_size=100).save(tmp_path / "sac")
     with pytest.raises(ValueError, match=r"not saved by ERSAC\.save"):
         ERSAC.load(tmp_path / "sac.zip")
+
+
+def test_saved_model_grows_with_the_stored_rows_not_the_capacity(tmp_path):
+    """Defect: the memory saved views of its capacity-sized tensors, and torch.save wrote their whole storage
+    (an ERTD3 zip was 244 MB after 300 steps at SB3's default buffer of a million)."""
+    from sb3_ersac import ERTD3
+
+    model = ERTD3("MlpPolicy", "Pendulum-v1", learning_starts=100, seed=0)
+    assert model.buffer_size == 1_000_000
+    model.learn(300)
+    model.save(tmp_path / "t")
+    with zipfile.ZipFile(tmp_path / "t.zip") as archive:
+        # TD3's 400-300 networks and their optimisers are the rest of the zip (about 6.6 MB)
+        assert archive.getinfo("episodic_memory.pt").file_size < 1_000_000
+
+
+def test_training_on_after_a_load_keeps_the_saved_memory_and_appends(tmp_path):
+    """Defect: loaded without its replay buffer, the model's new buffer wrote from row 0 over the memory's
+    oldest episodes (800 rows held after 800 + 300 steps)."""
+    model = ERSAC("MlpPolicy", "Pendulum-v1", learning_starts=100, batch_size=32, buffer_size=5000, seed=0)
+    model.learn(800)
+    model.save(tmp_path / "m")
+    saved = model.retrieval.memory
+    loaded = ERSAC.load(tmp_path / "m.zip", env=gym.make("Pendulum-v1"))
+    memory = loaded.retrieval.memory
+    assert loaded.replay_buffer.pos == 800 and memory.observations is loaded.replay_buffer.observations
+    np.testing.assert_array_equal(loaded.replay_buffer.observations[:800], model.replay_buffer.observations[:800])
+    loaded.learn(300, reset_num_timesteps=False)
+    memory = loaded.retrieval.memory
+    assert memory.n_slots == 1100 and loaded.replay_buffer.pos == 1100
+    np.testing.assert_array_equal(memory.observations[:800], saved.observations[:800])
+    np.testing.assert_array_equal(memory.episode[:800], saved.episode[:800])
+    assert (memory.episode[800:1100] >= saved.next_episode_id).all()  # the new steps are new episodes
