@@ -15,7 +15,8 @@ train in alternating chunks of env steps, so that machine drift hits both alike;
 second over all chunks.
 After the timed chunks it prices the parts of one env step for each agent (acting, storing the
 transition, acting then storing that state as training does, sampling a batch, one gradient step on a
-batch sampled beforehand), alternating the agents.
+batch sampled beforehand), alternating the agents. It also reports what building and filling each agent
+added to the process's resident memory, and the totals with what the process held before either.
 """
 
 from __future__ import annotations
@@ -79,15 +80,15 @@ def saved_transitions(path: str, env_id: str) -> dict[str, np.ndarray]:
     if memory.n_columns != 1:
         raise ValueError(f"{path} was trained with {memory.n_columns} envs; --fill-from reads a memory of one env.")
     rows = memory.n_rows_written
-    episode, step = memory.episode[:rows, 0].numpy(), memory.step[:rows, 0].numpy()
+    episode, step = memory.episode[:rows, 0], memory.step[:rows, 0]
     order = np.lexsort((step, episode))  # episodes are numbered as they start: oldest first, around the ring
-    obs = memory.observations[:rows, 0].numpy()[order]
+    obs = memory.observations[:rows, 0][order]
     episode = episode[order]
     last = np.append(episode[1:] != episode[:-1], True)
     next_obs = np.where(last[:, None], obs, np.roll(obs, -1, axis=0))
     columns = dict(
-        obs=obs, next_obs=next_obs, action=memory.actions[:rows, 0].numpy()[order],
-        reward=memory.rewards[:rows, 0].numpy()[order], done=last, truncated=np.zeros_like(last),
+        obs=obs, next_obs=next_obs, action=memory.actions[:rows, 0][order],
+        reward=memory.rewards[:rows, 0][order], done=last, truncated=np.zeros_like(last),
     )  # fmt: skip
     return {key: value[:, None] for key, value in columns.items()}  # (n, n_envs=1, ...), as random_transitions
 
@@ -105,10 +106,31 @@ def prefill(model, data: dict[str, np.ndarray]) -> float:
     return time.perf_counter() - start
 
 
-def part_writes(model, repeats: int) -> int:
-    """Writes per timing of a store part: the memory takes writes in a block at a time, so several blocks are
-    timed and the figure is the mean cost."""
-    return max(repeats, 4 * getattr(getattr(model.replay_buffer, "memory", None), "upkeep_block", 1))
+def resident_mb() -> float:
+    """This process's resident set now (``VmRSS``), in MiB; the peak where ``/proc`` is missing."""
+    try:
+        with open("/proc/self/status") as status:
+            for line in status:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def memory_mb(memory: EpisodicMemory) -> float:
+    """MiB of the arrays the memory holds itself: keys, episodes, lists and trees, not the replay buffer's arrays
+    it reads (the arrays' sizes, whether or not their pages are touched yet)."""
+    arrays = [memory.episodes.episode, memory.episodes.step, memory.episodes.episode_return, *memory.key_tables.values()]
+    for lists in memory.lists.values():
+        arrays += [lists.index, lists.bound, lists.bound_slot]
+    for tree in memory.trees.values():
+        arrays += [tree.node_of, tree.position, tree.ball, tree.lo, tree.hi, tree.child, tree.parent, tree.count]
+        arrays += [tree.members, tree.reach]
+    if not memory.transitions.bound:
+        arrays += [memory.transitions.observations, memory.transitions.actions, memory.transitions.rewards]
+    unique = {id(array): array for array in arrays}  # a tree's balls are its lists' bounds
+    return sum(array.nbytes for array in unique.values()) / 2**20
 
 
 def time_parts(
@@ -152,10 +174,9 @@ def time_parts(
                 model.predict(fresh["obs"][(cursor[name] + i) % len(fresh["obs"])])
 
             timed(f"{name}_act_ms", act)
-            writes = part_writes(model, repeats)
-            timed(f"{name}_store_ms", store, writes)
-            # as in training: the write stores the state just acted on (ERSAC keeps that search as its list)
-            timed(f"{name}_act_store_ms", act_then_store, writes)
+            timed(f"{name}_store_ms", store)
+            # as in training: the write stores the state just acted on
+            timed(f"{name}_act_store_ms", act_then_store)
             timed(f"{name}_sample_ms", lambda i, buffer=buffer: buffer.sample(batch_size))
             # the gradient step on one batch sampled beforehand, so that no retrieval is in its figure
             batch = buffer.sample(batch_size)
@@ -167,19 +188,15 @@ def time_parts(
     return {name: float(np.median(values)) for name, values in times.items()}
 
 
-def train_benchmark(args: argparse.Namespace) -> dict:
-    saved = saved_transitions(args.fill_from, args.env) if args.fill_from else None
-    if saved is not None:
-        data = {key: value[: args.fill] for key, value in saved.items()}
-    else:
-        data = random_transitions(args.env, args.fill, args.seed) if args.fill else None
+def build_agents(args: argparse.Namespace) -> tuple[dict, dict[str, float]]:
+    """Both agents of the pair; the resident memory (MiB) of the process before them (``before``, after a small
+    pair built once for the one-off costs) and what building each added."""
     base_class, expanded_name, settings = PAIRS[args.base]
-    base, expanded = args.base, expanded_name.lower()
 
-    def shared() -> dict:  # a fresh dict for each model: SB3 writes into the policy_kwargs it is given
+    def shared(buffer_size: int = args.buffer_size) -> dict:  # a fresh dict each time: SB3 writes into policy_kwargs
         return dict(
             learning_rate=1e-3,
-            buffer_size=args.buffer_size,
+            buffer_size=buffer_size,
             learning_starts=args.learning_starts,
             batch_size=args.batch_size,
             device=args.device,
@@ -187,22 +204,47 @@ def train_benchmark(args: argparse.Namespace) -> dict:
             **{key: dict(value) if isinstance(value, dict) else value for key, value in settings.items()},
         )
 
-    models = {
-        base: base_class()("MlpPolicy", args.env, **shared()),
-        expanded: getattr(sb3_ersac, expanded_name)("MlpPolicy", args.env, eta=args.eta, **shared()),
+    makers = {
+        args.base: lambda **size: base_class()("MlpPolicy", args.env, **shared(**size)),
+        expanded_name.lower(): lambda **size: getattr(sb3_ersac, expanded_name)(
+            "MlpPolicy", args.env, eta=args.eta, **shared(**size)
+        ),
     }
-    if args.upkeep_block:
-        models[expanded].replay_buffer.memory.upkeep_block = args.upkeep_block
+    for make in makers.values():  # one-off costs first (torch's first layers, the env's first build, the kernels)
+        make(buffer_size=10)
+    models, added = {}, {"before": resident_mb()}
+    for name, make in makers.items():
+        start = resident_mb()
+        models[name] = make()
+        added[name] = resident_mb() - start
+    return models, added
+
+
+def train_benchmark(args: argparse.Namespace) -> dict:
+    saved = saved_transitions(args.fill_from, args.env) if args.fill_from else None
+    if saved is not None:
+        data = {key: value[: args.fill] for key, value in saved.items()}
+    else:
+        data = random_transitions(args.env, args.fill, args.seed) if args.fill else None
+    base, expanded = args.base, PAIRS[args.base][1].lower()
+    # Resident memory of each agent: what building and filling it added to the process (both are built, then
+    # both filled, in the same order), and that plus what the process held before either (Python, torch, the
+    # env): what a process training that agent alone would hold.
+    models, rss = build_agents(args)
     # transitions for pricing the parts: new keys, each stored once (two store timings in each of the rounds);
     # random ones from a seed the fill did not use, or the saved run's next ones after the fill
     part_rounds = 3
-    n_fresh = part_rounds * 2 * max(part_writes(model, args.part_repeats) for model in models.values())
+    n_fresh = part_rounds * 2 * args.part_repeats
     if saved is not None and len(saved["obs"]) < args.fill + n_fresh:
         raise ValueError(
             f"--fill-from {args.fill_from} holds {len(saved['obs'])} transitions: the fill takes {args.fill} and the "
             f"parts need {n_fresh} more. Pass --fill {max(0, len(saved['obs']) - n_fresh)} or less."
         )
-    fill_seconds = {name: prefill(model, data) if data else 0.0 for name, model in models.items()}
+    fill_seconds = {}
+    for name, model in models.items():
+        start = resident_mb()
+        fill_seconds[name] = prefill(model, data) if data else 0.0
+        rss[name] += resident_mb() - start
     if not args.from_scratch:
         for model in models.values():
             model.learn(args.chunk, reset_num_timesteps=False)  # warm-up: env reset, first updates
@@ -220,10 +262,6 @@ def train_benchmark(args: argparse.Namespace) -> dict:
         fresh = random_transitions(args.env, n_fresh, args.seed + 1)
     parts = time_parts(models, args.batch_size, fresh, repeats=args.part_repeats, rounds=part_rounds)
     memory = models[expanded].replay_buffer.memory
-    tensors = [t for t in vars(memory).values() if isinstance(t, th.Tensor)]
-    tensors += [t for d in vars(memory).values() if isinstance(d, dict) for t in d.values() if isinstance(t, th.Tensor)]
-    tensors += [t for index in memory.indexes.values() for t in vars(index).values() if isinstance(t, th.Tensor)]
-    memory_bytes = sum(t.numel() * t.element_size() for t in tensors)
     result = {
         "env": args.env,
         "fill_from": args.fill_from,
@@ -242,8 +280,14 @@ def train_benchmark(args: argparse.Namespace) -> dict:
         "ratio": seconds[expanded] / seconds[base],
         "retrieval_ms_per_update": parts[f"{expanded}_sample_ms"] - parts[f"{base}_sample_ms"],
         "expanded_prefill_s": fill_seconds[expanded],
-        "upkeep_block": models[expanded].replay_buffer.memory.upkeep_block,
-        "memory_mb": memory_bytes / 2**20,
+        "memory_mb": memory_mb(memory),
+        "memory_reads_the_buffers_arrays": memory.transitions.bound,
+        "rss_before_mb": rss["before"],
+        f"{base}_rss_added_mb": rss[base],
+        f"{expanded}_rss_added_mb": rss[expanded],
+        f"{base}_rss_mb": rss["before"] + rss[base],
+        f"{expanded}_rss_mb": rss["before"] + rss[expanded],
+        "rss_ratio": (rss["before"] + rss[expanded]) / (rss["before"] + rss[base]),
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         **parts,
     }
@@ -253,23 +297,19 @@ def train_benchmark(args: argparse.Namespace) -> dict:
 def time_memory(memory: EpisodicMemory, data: dict[str, np.ndarray], rng: np.random.Generator, batch: int) -> dict:
     """Milliseconds of each retrieval operation on a filled memory (state key; the write keeps both keys' lists)."""
     n = memory.n_slots
-    slots = th.as_tensor(rng.integers(0, n, size=batch), device=memory.device)
+    slots = rng.integers(0, n, size=batch)
     episode, step = memory.slot_meta(slots)
     queries = memory.keys("state")[slots]
-    brute = EpisodicMemory(memory.capacity, 1, memory.obs_dim, memory.action_dim, memory.key_dim, device=memory.device)
-    brute.state_keys, brute.episode, brute.step, brute.n_rows_written = (
-        memory.state_keys, memory.episode, memory.step, memory.n_rows_written
-    )
-    obs = th.as_tensor(data["obs"][:, 0], dtype=th.float32)
-    act = th.as_tensor(data["action"][:, 0], dtype=th.float32)
+    obs = data["obs"][:, 0].astype(np.float32)
+    act = data["action"][:, 0].astype(np.float32)
     rows = iter(range(10**9))
 
     def overwrite_one_row() -> None:
         i = next(rows) % n
-        memory.write(i, obs[i : i + 1], act[i : i + 1], th.zeros(1), th.tensor([False]))
+        memory.write(i, obs[i : i + 1], act[i : i + 1], np.zeros(1), np.array([False]))
 
     operations = {
-        "brute_force_batch_ms": lambda: brute.nearest(queries, "state", 2, episode, step),
+        "searched_batch_ms": lambda: memory.nearest(queries, "state", 2, episode, step),
         "cached_batch_ms": lambda: memory.slot_neighbors(slots, "state"),
         "write_with_list_upkeep_ms": overwrite_one_row,
         "act_query_ms": lambda: memory.nearest(queries[next(rows) % batch :][:1], "state", 2),
@@ -277,13 +317,10 @@ def time_memory(memory: EpisodicMemory, data: dict[str, np.ndarray], rng: np.ran
     timings = {}
     for name, operation in operations.items():
         operation()
-        # a write's list upkeep comes a block at a time: time several blocks, so the figure is the mean cost
-        repeats = 5 if name.startswith("brute") else 4 * memory.upkeep_block if name.startswith("write") else 200
+        repeats = 20 if name.startswith("searched") else 200
         start = time.perf_counter()
         for _ in range(repeats):
             operation()
-        if memory.device.type == "cuda":
-            th.cuda.synchronize()
         timings[name] = (time.perf_counter() - start) / repeats * 1e3
     return timings
 
@@ -296,20 +333,17 @@ def retrieval_benchmark(args: argparse.Namespace) -> dict:
     obs_dim, action_dim = data["obs"].shape[-1], data["action"].shape[-1]
     results = {}
     for n in args.sizes:
-        memory = EpisodicMemory(
-            n, 1, obs_dim, action_dim, 10, device=args.device, n_neighbors=2, cached_keys=("state", "state_action")
-        )
-        obs = th.as_tensor(data["obs"][:n], dtype=th.float32)
-        act = th.as_tensor(data["action"][:n], dtype=th.float32)
-        ends = th.as_tensor(data["done"][:n])
+        memory = EpisodicMemory(n, 1, obs_dim, action_dim, 10, n_neighbors=2, cached_keys=("state", "state_action"))
+        obs = data["obs"][:n].astype(np.float32)
+        act = data["action"][:n].astype(np.float32)
+        ends = data["done"][:n]
         start = time.perf_counter()
         with memory.deferred_cache_updates():
             for i in range(n):
-                memory.write(i, obs[i], act[i], th.zeros(1), ends[i])
+                memory.write(i, obs[i], act[i], np.zeros(1), ends[i])
         build = time.perf_counter() - start
-        results[n] = {**time_memory(memory, data, rng, args.batch_size), "bulk_build_s": build}
-    return {"env": args.env, "device": args.device, "threads": th.get_num_threads(), "batch_size": args.batch_size,
-            "sizes": results}  # fmt: skip
+        results[n] = {**time_memory(memory, data, rng, args.batch_size), "bulk_build_s": build, "memory_mb": memory_mb(memory)}
+    return {"env": args.env, "threads": th.get_num_threads(), "batch_size": args.batch_size, "sizes": results}
 
 
 def pin_mmap_threshold(size: int) -> bool:
@@ -341,7 +375,6 @@ def main() -> None:
     parser.add_argument(
         "--part-repeats", type=int, default=100, help="calls per round when pricing the parts (CrossQ's 2048-wide critics: 5)"
     )
-    parser.add_argument("--upkeep-block", type=int, default=0, help="the memory's upkeep_block (0: its default)")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--seed", type=int, default=0)
@@ -391,6 +424,12 @@ def main() -> None:
     print(
         f"retrieval per update: {result['retrieval_ms_per_update']:.2f} ms; memory {result['memory_mb']:.1f} MB; "
         f"peak RSS {result['peak_rss_mb']:.0f} MB; {names[1]} prefill {result['expanded_prefill_s']:.1f} s"
+    )
+    print(
+        f"resident: {result['rss_before_mb']:.0f} MiB before the agents; "
+        f"{names[0]} +{result[f'{names[0]}_rss_added_mb']:.0f}, {names[1]} +{result[f'{names[1]}_rss_added_mb']:.0f} MiB "
+        "(built and filled); ratio of the totals "
+        f"{result['rss_ratio']:.3f}"
     )
 
 

@@ -35,13 +35,13 @@ def test_training_benchmark_fills_from_a_saved_runs_memory(tmp_path):
     model = sb3_ersac.ERSAC("MlpPolicy", "Pendulum-v1", buffer_size=1000, learning_starts=100, seed=0)
     model.learn(400)
     model.save(tmp_path / "run.zip")
-    small = ("--env", "Pendulum-v1", "--buffer-size", "500", "--steps", "40", "--chunk", "20", "--upkeep-block", "8")
+    small = ("--env", "Pendulum-v1", "--buffer-size", "500", "--steps", "40", "--chunk", "20")
     small += ("--part-repeats", "5", "--fill-from", str(tmp_path / "run.zip"))
-    result = run_speed(*small, "--fill", "150")  # the parts store 3 x 2 x 32 of the run's next transitions
+    result = run_speed(*small, "--fill", "150")  # the parts store 3 x 2 x 5 of the run's next transitions
     assert result["fill_from"] == str(tmp_path / "run.zip") and result["stored_transitions"] > 150
     assert result["ersac_store_ms"] > 0 and result["ersac_sample_ms"] > 0
-    done = subprocess.run([sys.executable, str(SPEED), *small, "--fill", "300"], capture_output=True, text=True, timeout=600)
-    assert done.returncode != 0 and "holds 400 transitions: the fill takes 300 and the parts need 192 more" in done.stderr
+    done = subprocess.run([sys.executable, str(SPEED), *small, "--fill", "380"], capture_output=True, text=True, timeout=600)
+    assert done.returncode != 0 and "holds 400 transitions: the fill takes 380 and the parts need 30 more" in done.stderr
 
 
 def test_training_benchmark_of_another_base():

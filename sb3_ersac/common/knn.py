@@ -4,12 +4,12 @@ Compiled with numba (``cache=True``: compiled once per install, then read from d
 the CPU on NumPy arrays, next to SB3's NumPy replay buffer, whatever the model's device.
 
 :class:`KeyTree` is a k-d tree over the stored slots of one ``(n_slots, key_dim)`` float32 key table.
-Every node keeps the exact bounding box of the keys below it, their number, and the largest *ball*
-(squared radius, one per slot, see :meth:`KeyTree.within`) among them. Boxes, counts and balls are kept
-exact on every insert and removal (the path to the root is refitted), so both searches prune with true
-bounds and stay exact, and a write costs a path of the tree: about ``log N``, not ``N``. A full leaf is
-split at the median of its widest side; the tree is rebuilt from scratch when removals have left it
-with many more nodes than a fresh build would have.
+Every node keeps the exact bounding box of the keys below it, their number, and what their *balls*
+(squared radii, one per slot, see :meth:`KeyTree.within`) reach: the largest, and a box that holds them
+all. Boxes, counts and reaches are kept exact on every insert and removal (the path to the root is
+refitted), so both searches prune with true bounds and stay exact, and a write costs a path of the
+tree: about ``log N``, not ``N``. A full leaf is split at the median of its widest side; the tree is
+rebuilt from scratch when removals have left it with many more nodes than a fresh build would have.
 
 All distances are squared L2 in float64 from the float32 keys, summed in coordinate order, and ties go
 to the lower slot index, so the choice of the K nearest is exact at any key scale (float64 keeps about
@@ -23,6 +23,8 @@ Exclusions: query ``b`` may not choose a slot of episode ``episode[b]`` at step 
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numba import njit
 
@@ -30,6 +32,9 @@ from numba import njit
 LEAF_SIZE = 32
 # A rebuild packs leaves this full, so that inserts fill them before they split.
 _BUILD_LEAF = LEAF_SIZE // 2
+# Relative room a ball's box keeps around it, far above float64 rounding of the keys and radii: the boxes
+# only prune, and every slot they let through is measured exactly.
+_BALL_SLACK = 1e-9
 # Rebuilt when the nodes exceed this many times a fresh build's, plus a floor.
 _REBUILD_FACTOR = 3
 _REBUILD_FLOOR = 4096
@@ -168,7 +173,7 @@ def _within_one(keys, lo, hi, child, count, members, reach, ball, query, out_slo
     while top > 0:
         top -= 1
         node = stack[top]
-        if count[node] == 0 or _box_squared(lo, hi, node, query) > reach[node]:
+        if count[node] == 0 or _outside_reach(lo, hi, reach, node, query):
             continue
         left = child[node, 0]
         if left < 0:
@@ -192,10 +197,55 @@ def _within_one(keys, lo, hi, child, count, members, reach, ball, query, out_slo
 
 
 @njit(cache=True)
+def _ball_side(keys, ball, slot, d):
+    """Half the side of a box around slot's key, on coordinate ``d``, that holds its ball, with room to spare for
+    rounding (``-1``: no ball)."""
+    if ball[slot] < 0:
+        return -1.0
+    radius = math.sqrt(ball[slot])
+    return radius + _BALL_SLACK * (radius + abs(np.float64(keys[slot, d])))
+
+
+@njit(cache=True, inline="always")
+def _grow_reach(keys, reach, ball, slot, node):
+    """Widen the node's reach to hold the ball of ``slot``; whether it changed."""
+    changed = False
+    if ball[slot] > reach[node, 2, 0]:
+        reach[node, 2, 0] = ball[slot]
+        changed = True
+    for d in range(keys.shape[1]):
+        side = _ball_side(keys, ball, slot, d)
+        if side < 0:
+            return False
+        centre = np.float64(keys[slot, d])
+        if centre - side < reach[node, 0, d]:
+            reach[node, 0, d] = centre - side
+            changed = True
+        if centre + side > reach[node, 1, d]:
+            reach[node, 1, d] = centre + side
+            changed = True
+    return changed
+
+
+@njit(cache=True, inline="always")
+def _outside_reach(lo, hi, reach, node, query):
+    """Whether ``query`` lies outside every ball of the node's slots: outside the box that holds them, or farther
+    from the node's key box than the largest ball reaches."""
+    if _box_squared(lo, hi, node, query) > reach[node, 2, 0]:
+        return True
+    for d in range(query.shape[0]):
+        if query[d] < reach[node, 0, d] or query[d] > reach[node, 1, d]:
+            return True
+    return False
+
+
+@njit(cache=True)
 def _refit_leaf(keys, lo, hi, count, members, reach, ball, node):
     lo[node, :] = np.inf
     hi[node, :] = -np.inf
-    largest = -np.inf
+    reach[node, 0, :] = np.inf
+    reach[node, 1, :] = -np.inf
+    reach[node, 2, 0] = -np.inf
     for m in range(count[node]):
         slot = members[node, m]
         for d in range(keys.shape[1]):
@@ -204,9 +254,7 @@ def _refit_leaf(keys, lo, hi, count, members, reach, ball, node):
                 lo[node, d] = value
             if value > hi[node, d]:
                 hi[node, d] = value
-        if ball[slot] > largest:
-            largest = ball[slot]
-    reach[node] = largest
+        _grow_reach(keys, reach, ball, slot, node)
 
 
 @njit(cache=True)
@@ -215,7 +263,9 @@ def _refit_inner(lo, hi, child, count, reach, node):
     for d in range(lo.shape[1]):
         lo[node, d] = min(lo[left, d], lo[right, d])
         hi[node, d] = max(hi[left, d], hi[right, d])
-    reach[node] = max(reach[left], reach[right])
+        reach[node, 0, d] = min(reach[left, 0, d], reach[right, 0, d])
+        reach[node, 1, d] = max(reach[left, 1, d], reach[right, 1, d])
+    reach[node, 2, 0] = max(reach[left, 2, 0], reach[right, 2, 0])
 
 
 @njit(cache=True)
@@ -229,10 +279,10 @@ def _refit_path(keys, lo, hi, child, parent, count, members, reach, ball, leaf):
 
 
 @njit(cache=True)
-def _raise_path(reach, parent, leaf, value):
+def _raise_path(keys, reach, parent, ball, slot, leaf):
+    """Widen the reach boxes from ``leaf`` up to hold the (grown) ball of ``slot``."""
     node = leaf
-    while node >= 0 and reach[node] < value:
-        reach[node] = value
+    while node >= 0 and _grow_reach(keys, reach, ball, slot, node):
         node = parent[node]
 
 
@@ -284,8 +334,7 @@ def _insert(keys, lo, hi, child, parent, count, members, reach, ball, node_of, p
                 lo[node, d] = value
             if value > hi[node, d]:
                 hi[node, d] = value
-        if ball[slot] > reach[node]:
-            reach[node] = ball[slot]
+        _grow_reach(keys, reach, ball, slot, node)
         left = child[node, 0]
         if left < 0:
             if count[node] > members.shape[1]:  # full: split it and go on into one of the halves
@@ -417,7 +466,11 @@ class KeyTree:
         self.parent = np.full(n, -1, np.int32)
         self.count = np.zeros(n, np.int32)
         self.members = np.full((n, LEAF_SIZE), -1, np.int32)
-        self.reach = np.full(n, -np.inf)
+        # per node, what the balls of its slots reach: a box that holds them (low, then high corner) and the
+        # largest ball (at [node, 2, 0])
+        self.reach = np.empty((n, 3, key_dim))
+        self.reach[:, 0] = np.inf
+        self.reach[:, 1:] = -np.inf
 
     def _reserve(self, extra: int) -> None:
         """Room for ``extra`` more nodes (each insert may add two)."""
@@ -455,7 +508,7 @@ class KeyTree:
         if leaf < 0:
             return
         if self.ball[slot] >= old:
-            _raise_path(self.reach, self.parent, leaf, self.ball[slot])
+            _raise_path(self.keys, self.reach, self.parent, self.ball, slot, leaf)
         else:
             _refit_path(
                 self.keys, self.lo, self.hi, self.child, self.parent, self.count, self.members, self.reach, self.ball,

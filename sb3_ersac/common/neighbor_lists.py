@@ -57,7 +57,7 @@ def _search_list(keys, lo, hi, child, parent, count, members, reach, node_of, in
     leaf = node_of[slot]
     if leaf >= 0:
         if bound[slot] >= old:
-            _raise_path(reach, parent, leaf, bound[slot])
+            _raise_path(keys, reach, parent, bound, slot, leaf)
         else:
             _refit_path(keys, lo, hi, child, parent, count, members, reach, bound, leaf)
 
