@@ -476,16 +476,19 @@ class KeyTree:
         """Room for ``extra`` more nodes (each insert may add two)."""
         if self.n_nodes + extra <= self.count.shape[0]:
             return
-        old = (self.lo, self.hi, self.child, self.parent, self.count, self.members, self.reach)
+        old = self._nodes()
         self._allocate(max(2 * self.count.shape[0], self.n_nodes + extra), self.keys.shape[1])
-        for new, previous in zip((self.lo, self.hi, self.child, self.parent, self.count, self.members, self.reach), old):
+        for new, previous in zip(self._nodes(), old):
             new[: self.n_nodes] = previous[: self.n_nodes]
+
+    def _nodes(self) -> list[np.ndarray]:
+        return [self.lo, self.hi, self.child, self.parent, self.count, self.members, self.reach]
 
     @property
     def size(self) -> int:
         return int(self.count[0])
 
-    def arrays(self) -> tuple:
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The node arrays, in the order the kernels take them."""
         return self.lo, self.hi, self.child, self.count, self.members
 
@@ -555,7 +558,7 @@ class KeyTree:
         index = np.empty((batch, k), np.int64)
         distance = np.empty((batch, k), np.float64)
         _knn_batch(
-            self.keys, *self.arrays(), queries, k, slot_episode, slot_step,
+            self.keys, self.lo, self.hi, self.child, self.count, self.members, queries, k, slot_episode, slot_step,
             np.ascontiguousarray(episode, np.int64), np.ascontiguousarray(from_step, np.int64), index, distance,
         )  # fmt: skip
         return index, distance
@@ -564,7 +567,8 @@ class KeyTree:
         """Every inserted slot ``j`` whose ball holds ``query``: ``|query - k_j|^2 <= ball[j]``; returns the slots
         and their squared distances, in no particular order."""
         out_slot, out_squared, n = _within_one(
-            self.keys, *self.arrays(), self.reach, self.ball, np.asarray(query, np.float64),
+            self.keys, self.lo, self.hi, self.child, self.count, self.members, self.reach, self.ball,
+            np.asarray(query, np.float64),
             np.empty(16, np.int64), np.empty(16, np.float64),
         )  # fmt: skip
         return out_slot[:n], out_squared[:n]

@@ -18,7 +18,7 @@ import math
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, cast
 
 import numpy as np
 import torch as th
@@ -484,7 +484,9 @@ class EpisodicMemory:
         action_dim = numpy["actions"].shape[-1]
         key_dim = numpy["state_projection"].shape[-1]
         cached_keys = tuple(key for key in str(state["cached_keys"]).split(",") if key)
-        key_names = tuple(key for key in str(state.get("key_names", ",".join(KEY_NAMES))).split(",") if key)
+        key_names = cast(
+            tuple[KeyName, ...], tuple(key for key in str(state.get("key_names", ",".join(KEY_NAMES))).split(",") if key)
+        )
         capacity, n_columns = int(state["capacity"]), int(state["n_columns"])
         memory = cls(
             capacity, n_columns, obs_dim, action_dim, key_dim, state["gamma"], 0, int(state["n_neighbors"]),

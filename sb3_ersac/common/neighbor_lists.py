@@ -244,8 +244,8 @@ class NeighborLists:
         self.bound.fill(np.inf)
         self.bound_slot.fill(-1)
         tree.rebuild(slots)
-        _search_all(tree.keys, *tree.arrays(), self.index, self.bound, self.bound_slot, slot_episode, slot_step,
-                    np.asarray(slots, np.int64))  # fmt: skip
+        _search_all(tree.keys, tree.lo, tree.hi, tree.child, tree.count, tree.members, self.index, self.bound,
+                    self.bound_slot, slot_episode, slot_step, np.asarray(slots, np.int64))  # fmt: skip
         tree.refit()
 
     def read(self, slots: np.ndarray, k: int | None = None) -> tuple[np.ndarray, np.ndarray]:

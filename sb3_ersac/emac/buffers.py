@@ -190,7 +190,7 @@ class EMACReplayBuffer(MemoryReplayBuffer):
             (self.dones[batch_inds, env_indices] * (1 - self.timeouts[batch_inds, env_indices])).reshape(-1, 1),
             self._normalize_reward(self.rewards[batch_inds, env_indices].reshape(-1, 1), env),
         )
-        observations, actions, next_observations, dones, rewards = map(self.to_torch, data)
+        observations, actions, next_observations, dones, rewards = (self.to_torch(cast(np.ndarray, x)) for x in data)
         slots = batch_inds * self.memory.n_columns + env_indices
         values, valid = self.memory_values(slots)
         values = scale_returns_like_rewards(values, env)
@@ -234,4 +234,4 @@ class EMACReplayBuffer(MemoryReplayBuffer):
         else:
             temperature = float(self.temperature)
         values = self.memory.weighted_sum(returns, neighbors, valid, "softmin", temperature)
-        return values, valid.any(axis=1)
+        return values, np.asarray(valid.any(axis=1))
