@@ -35,6 +35,8 @@ _BUILD_LEAF = LEAF_SIZE // 2
 # Relative room a ball's box keeps around it, far above float64 rounding of the keys and radii: the boxes
 # only prune, and every slot they let through is measured exactly.
 _BALL_SLACK = 1e-9
+# Relative room of the float32 reach, above float32's rounding (6e-8).
+_FLOAT32_ROOM = 1e-6
 # Rebuilt when the nodes exceed this many times a fresh build's, plus a floor.
 _REBUILD_FACTOR = 3
 _REBUILD_FLOOR = 4096
@@ -198,31 +200,38 @@ def _within_one(keys, lo, hi, child, count, members, reach, ball, query, out_slo
 
 @njit(cache=True)
 def _ball_side(keys, ball, slot, d):
-    """Half the side of a box around slot's key, on coordinate ``d``, that holds its ball, with room to spare for
-    rounding (``-1``: no ball)."""
-    if ball[slot] < 0:
-        return -1.0
+    """Half the side of a box around slot's key, on coordinate ``d``, that holds its ball (of at least 0), with
+    room to spare for rounding."""
     radius = math.sqrt(ball[slot])
     return radius + _BALL_SLACK * (radius + abs(np.float64(keys[slot, d])))
 
 
 @njit(cache=True, inline="always")
+def _widened(value, direction):
+    """``value`` moved outwards (``direction`` +1: up, -1: down) by more than float32 rounding, so that the
+    float32 reach stays on the safe side of the float64 value."""
+    return value + direction * (abs(value) * _FLOAT32_ROOM + 1e-30)
+
+
+@njit(cache=True, inline="always")
 def _grow_reach(keys, reach, ball, slot, node):
     """Widen the node's reach to hold the ball of ``slot``; whether it changed."""
+    if ball[slot] < 0:  # no ball
+        return False
     changed = False
-    if ball[slot] > reach[node, 2, 0]:
-        reach[node, 2, 0] = ball[slot]
+    largest = np.float32(_widened(ball[slot], 1.0))
+    if largest > reach[node, 2, 0]:
+        reach[node, 2, 0] = largest
         changed = True
     for d in range(keys.shape[1]):
         side = _ball_side(keys, ball, slot, d)
-        if side < 0:
-            return False
         centre = np.float64(keys[slot, d])
-        if centre - side < reach[node, 0, d]:
-            reach[node, 0, d] = centre - side
+        low, high = np.float32(_widened(centre - side, -1.0)), np.float32(_widened(centre + side, 1.0))
+        if low < reach[node, 0, d]:
+            reach[node, 0, d] = low
             changed = True
-        if centre + side > reach[node, 1, d]:
-            reach[node, 1, d] = centre + side
+        if high > reach[node, 1, d]:
+            reach[node, 1, d] = high
             changed = True
     return changed
 
@@ -468,7 +477,7 @@ class KeyTree:
         self.members = np.full((n, LEAF_SIZE), -1, np.int32)
         # per node, what the balls of its slots reach: a box that holds them (low, then high corner) and the
         # largest ball (at [node, 2, 0])
-        self.reach = np.empty((n, 3, key_dim))
+        self.reach = np.empty((n, 3, key_dim), np.float32)
         self.reach[:, 0] = np.inf
         self.reach[:, 1:] = -np.inf
 
