@@ -361,3 +361,9 @@ def test_deferred_cache_rebuild_equals_incremental_updates():
     episode, step = bulk.slot_meta(slots)
     reference = bulk.nearest(bulk.keys("state"), "state", 2, episode, step)
     assert np.array_equal(bulk.slot_neighbors(slots, "state").index, reference.index)
+
+
+def test_warm_up_runs_every_kernel_on_a_tiny_memory():
+    from sb3_ersac.common.warm import warm
+
+    assert warm() > 0

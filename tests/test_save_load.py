@@ -8,7 +8,6 @@ import zipfile
 import gymnasium as gym
 import numpy as np
 import pytest
-import torch as th
 from stable_baselines3.common.env_util import make_vec_env
 
 from sb3_ersac import ERSAC
