@@ -22,3 +22,5 @@ else
   "$VENV/bin/python" -m pip install -q --no-deps -e .
   "$VENV/bin/python" -m pip check
 fi
+# numba compiles the retrieval kernels once into its disk cache (__pycache__), not in every test or training process
+"$VENV/bin/python" -m sb3_ersac.common.warm

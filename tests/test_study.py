@@ -203,12 +203,19 @@ def test_report_of_a_tiny_real_study(tiny_study, tmp_path):
     assert {"qbias.png", "qbias.csv", "qbias_final.md", "qbias_final_task.md", "table_curve_mean.md"} <= written
     # today's callback: every variant's bias in its critic's units, REDQ-normalised, and in the task's units
     final_bias = (tmp_path / "qbias_final.md").read_text()
-    assert final_bias.count("(1 seed, at 400)") == 3, final_bias
+    # the seeds in each column's heading, the step in a column of its own
+    assert final_bias.count("(n=1)") == 3 and "| Pendulum-v1 | 400 |" in final_bias, final_bias
     table = (tmp_path / "table.md").read_text()
+    heading, _, row = table.splitlines()[:3]
+    best_cells = dict(
+        zip(*([cell.strip() for cell in line.strip().strip("|").split("|")] for line in (heading, row)), strict=True)
+    )
+    assert best_cells["Task"] == "Pendulum-v1" and best_cells["steps"] == "400", table
     for spec in specs:
         with np.load(next(spec.folder(study).glob("*/Pendulum-v1_1/evaluations.npz"))) as data:
             best = data["results"].mean(axis=1).max()
-        assert f"| {best:.1f} (1 seed, 400 steps) |" in table  # one seed: no spread
+        cell = best_cells[f"{spec.variant} (n=1)"]
+        assert "±" not in cell and float(cell) == pytest.approx(best, abs=0.5), table  # one seed: no spread
 
 
 def test_an_empty_or_reversed_seed_range_is_an_error(tmp_path, capsys):
