@@ -81,7 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="join this Ray cluster instead of starting a local Ray: auto, host:port or ray://host:port",
     )
-    run.add_argument("--models", action="store_true", help="also keep rl-zoo3's models (<algo>/<env>_1/*.zip)")
+    run.add_argument("--models", action="store_true", help="also keep rl-zoo3's models (the .zip files of <algo>/<env>_1/)")
     run.add_argument("--dry-run", action="store_true", help="only list the runs to train")
     run.add_argument("--params", nargs="*", default=[], help="more rl-zoo3 -params for every run, e.g. learning_starts:100")
     status = commands.add_parser("status", help="list the runs of the grid that are missing, and the command that trains them")
