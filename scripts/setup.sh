@@ -16,7 +16,11 @@ if ! "$VENV/bin/python" -c "import torch" 2>/dev/null; then
 fi
 if [ "${1:-}" = "--latest" ]; then
   "$VENV/bin/python" -m pip install -q --upgrade pip
-  "$VENV/bin/python" -m pip install -q --upgrade --upgrade-strategy eager -e ".[dev]"
+  # torch stays the one installed above: an eager upgrade would replace it with the newest (CUDA) build
+  torch_pin=$(mktemp)
+  "$VENV/bin/python" -c "import torch; print('torch==' + torch.__version__.split('+')[0])" > "$torch_pin"
+  "$VENV/bin/python" -m pip install -q --upgrade --upgrade-strategy eager -c "$torch_pin" -e ".[dev]"
+  rm -f "$torch_pin"
 else
   "$VENV/bin/python" -m pip install -q -r requirements/dev.txt
   "$VENV/bin/python" -m pip install -q --no-deps -e .
