@@ -249,6 +249,17 @@ def _outside_reach(lo, hi, reach, node, query):
 
 
 @njit(cache=True)
+def _grow_box(keys, lo, hi, slot, node):
+    """Widen ``node``'s bounding box to hold ``slot``'s key."""
+    for d in range(keys.shape[1]):
+        value = keys[slot, d]
+        if value < lo[node, d]:
+            lo[node, d] = value
+        if value > hi[node, d]:
+            hi[node, d] = value
+
+
+@njit(cache=True)
 def _refit_leaf(keys, lo, hi, count, members, reach, ball, node):
     lo[node, :] = np.inf
     hi[node, :] = -np.inf
@@ -257,12 +268,7 @@ def _refit_leaf(keys, lo, hi, count, members, reach, ball, node):
     reach[node, 2, 0] = -np.inf
     for m in range(count[node]):
         slot = members[node, m]
-        for d in range(keys.shape[1]):
-            value = keys[slot, d]
-            if value < lo[node, d]:
-                lo[node, d] = value
-            if value > hi[node, d]:
-                hi[node, d] = value
+        _grow_box(keys, lo, hi, slot, node)
         _grow_reach(keys, reach, ball, slot, node)
 
 
@@ -337,12 +343,7 @@ def _insert(keys, lo, hi, child, parent, count, members, reach, ball, node_of, p
     node = 0
     while True:
         count[node] += 1
-        for d in range(keys.shape[1]):
-            value = keys[slot, d]
-            if value < lo[node, d]:
-                lo[node, d] = value
-            if value > hi[node, d]:
-                hi[node, d] = value
+        _grow_box(keys, lo, hi, slot, node)
         _grow_reach(keys, reach, ball, slot, node)
         left = child[node, 0]
         if left < 0:

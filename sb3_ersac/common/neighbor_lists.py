@@ -41,11 +41,11 @@ SLACK = 2
 
 
 @njit(cache=True)
-def _search_list(keys, lo, hi, child, parent, count, members, reach, node_of, index, bound, bound_slot,
-                 slot_episode, slot_step, slot, scratch_index, scratch_squared):  # fmt: skip
-    """Search the list of ``slot`` afresh (its episode from its own step on excluded) and keep its ball."""
+def _store_search(keys, lo, hi, child, count, members, index, bound, bound_slot, slot_episode, slot_step, slot,
+                  scratch_index, scratch_squared):  # fmt: skip
+    """Search the ``length + 1`` nearest of ``slot`` (its episode from its own step on excluded): the first
+    ``length`` become its list, the last its bound."""
     length = index.shape[1]
-    old = bound[slot]
     _knn_one(
         keys, lo, hi, child, count, members, keys[slot].astype(np.float64), length + 1, slot_episode, slot_step,
         slot_episode[slot], slot_step[slot], scratch_index, scratch_squared,
@@ -54,6 +54,15 @@ def _search_list(keys, lo, hi, child, parent, count, members, reach, node_of, in
         index[slot, j] = scratch_index[j]
     bound[slot] = scratch_squared[length]
     bound_slot[slot] = scratch_index[length]
+
+
+@njit(cache=True)
+def _search_list(keys, lo, hi, child, parent, count, members, reach, node_of, index, bound, bound_slot,
+                 slot_episode, slot_step, slot, scratch_index, scratch_squared):  # fmt: skip
+    """Search the list of ``slot`` afresh (its episode from its own step on excluded) and keep its ball."""
+    old = bound[slot]
+    _store_search(keys, lo, hi, child, count, members, index, bound, bound_slot, slot_episode, slot_step, slot,
+                  scratch_index, scratch_squared)  # fmt: skip
     leaf = node_of[slot]
     if leaf >= 0:
         if bound[slot] >= old:
@@ -182,15 +191,8 @@ def _search_all(keys, lo, hi, child, count, members, index, bound, bound_slot, s
     scratch_index = np.empty(length + 1, np.int64)
     scratch_squared = np.empty(length + 1, np.float64)
     for s in range(slots.shape[0]):
-        slot = slots[s]
-        _knn_one(
-            keys, lo, hi, child, count, members, keys[slot].astype(np.float64), length + 1, slot_episode, slot_step,
-            slot_episode[slot], slot_step[slot], scratch_index, scratch_squared,
-        )  # fmt: skip
-        for j in range(length):
-            index[slot, j] = scratch_index[j]
-        bound[slot] = scratch_squared[length]
-        bound_slot[slot] = scratch_index[length]
+        _store_search(keys, lo, hi, child, count, members, index, bound, bound_slot, slot_episode, slot_step,
+                      slots[s], scratch_index, scratch_squared)  # fmt: skip
 
 
 @njit(cache=True)
