@@ -11,6 +11,9 @@ Examples::
     python -m sb3_ersac.study run --algos ersac --etas 0 0.05 0.25 0.5 0.75 1.0 --envs Pendulum-v1 --seeds 0-2
     python -m sb3_ersac.study status --algos ersac sac --envs Pendulum-v1 --seeds 0-4
     python -m sb3_ersac.study report --out docs/results
+    # tune the episodic knobs per task (rl-zoo3 -optimize workers on one optuna journal), then report the studies
+    python -m sb3_ersac.study tune --envs Hopper-v5 LunarLanderContinuous-v3 --trials 16 --workers 2
+    python -m sb3_ersac.study tuning-report
 
 Run it again with the same arguments to resume: finished runs are skipped, half-finished ones redone.
 """
@@ -63,7 +66,8 @@ def _specs(parser: argparse.ArgumentParser, args: argparse.Namespace) -> list[Ru
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The command line of ``python -m sb3_ersac.study`` (its sub-commands ``run``, ``status`` and ``report``)."""
+    """The command line of ``python -m sb3_ersac.study`` (its sub-commands ``run``, ``status``, ``report``, ``tune``
+    and ``tuning-report``)."""
     parser = argparse.ArgumentParser(
         prog="python -m sb3_ersac.study", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -96,7 +100,65 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="per task, only the seeds every variant of the task has finished (for a study stopped part-way)",
     )
+    tune = commands.add_parser("tune", help="fill each task's tuning study up with rl-zoo3 -optimize workers")
+    tune.add_argument("--algo", default="ersac")
+    tune.add_argument("--envs", nargs="+", required=True)
+    tune.add_argument("--trials", type=int, default=16, help="finished (complete or pruned) trials per task")
+    tune.add_argument(
+        "-n", "--n-timesteps", type=int, default=None, help="steps per trial (default 50 000; 10 000 on InvertedPendulum)"
+    )
+    tune.add_argument("--n-evaluations", type=int, default=10, help="evaluations per trial, read by the median pruner")
+    tune.add_argument("--eval-episodes", type=int, default=10)
+    tune.add_argument("--eval-envs", type=int, default=10, help="evaluate the episodes on this many envs at once")
+    tune.add_argument("--n-startup-trials", type=int, default=5, help="random trials before TPE and the pruner start")
+    tune.add_argument("--workers", type=int, default=2, help="rl-zoo3 worker processes per task, one torch thread each")
+    tune.add_argument("--tuning-dir", default="logs/tuning", help="holds the studies' optuna journal (optuna.log)")
+    tune.add_argument("--log-folder", default="logs/tuning-workers", help="rl-zoo3's logs and each worker's output")
+    tuning_report = commands.add_parser("tuning-report", help="trial tables, plots and best settings of the studies")
+    tuning_report.add_argument("--tuning-dir", default="logs/tuning")
+    tuning_report.add_argument("--out", default=None, help="default: the tuning folder")
     return parser
+
+
+def _tune(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+    from sb3_ersac.study.tuning import tune, tuning_task
+
+    budget = dict(
+        n_evaluations=args.n_evaluations,
+        eval_episodes=args.eval_episodes,
+        eval_envs=args.eval_envs,
+        n_startup_trials=args.n_startup_trials,
+    )
+    try:
+        tasks = [tuning_task(args.algo, env, args.trials, args.n_timesteps, **budget) for env in args.envs]
+        failed = tune(tasks, args.tuning_dir, args.workers, args.log_folder)
+    except (ValueError, RuntimeError) as error:  # a budget it refuses, another tune on the folder
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    return 1 if failed else 0
+
+
+def _report(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+    # imported here: the report needs the study extra (rliable, scipy, matplotlib), training does not
+    from sb3_ersac.study.report import write_report
+
+    seeds = _report_seeds(parser, args.seeds)
+    written = write_report(args.study_dir, args.out, args.variants, only_seeds=seeds, matched_seeds=args.matched_seeds)
+    if not written:
+        print(f"{args.study_dir} has no finished runs yet: nothing to report.")
+    return 0
+
+
+def _tuning_report(args: argparse.Namespace) -> int:
+    from sb3_ersac.study.tuning import write_tuning_report
+
+    try:
+        written = write_tuning_report(args.tuning_dir, args.out)
+    except FileNotFoundError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    print(f"wrote {len(written)} files to {args.out or args.tuning_dir}")
+    return 0
 
 
 def _report_seeds(parser: argparse.ArgumentParser, text: list[str] | None) -> list[int] | None:
@@ -111,15 +173,12 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
 
+    if args.command == "tune":
+        return _tune(parser, args)
+    if args.command == "tuning-report":
+        return _tuning_report(args)
     if args.command == "report":
-        # imported here: the report needs the study extra (rliable, scipy, matplotlib), training does not
-        from sb3_ersac.study.report import write_report
-
-        seeds = _report_seeds(parser, args.seeds)
-        written = write_report(args.study_dir, args.out, args.variants, only_seeds=seeds, matched_seeds=args.matched_seeds)
-        if not written:
-            print(f"{args.study_dir} has no finished runs yet: nothing to report.")
-        return 0
+        return _report(parser, args)
     specs = _specs(parser, args)
     todo = missing(specs, args.study_dir)
     if args.command == "status" or args.dry_run:

@@ -294,8 +294,9 @@ class StudyLock:
     driver's host and pid. A lock left by a driver that died on this host is taken over; one from another
     host is refused, since only that host can tell whether its driver still runs."""
 
-    def __init__(self, study_dir: Path):
+    def __init__(self, study_dir: Path, folder_option: str = "--study-dir"):
         self.path = Path(study_dir) / LOCK_NAME
+        self.folder_option = folder_option  # named in the refusal: the command-line option that picks the folder
         self.owner = {"host": socket.gethostname(), "pid": os.getpid(), "pid_start": _process_start(os.getpid())}
         self.owner["since"] = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
 
@@ -369,11 +370,11 @@ class StudyLock:
         if host == self.owner["host"]:
             return (
                 f"Another driver (pid {pid} on this host, since {holder.get('since')}) is running the study in"
-                f" {self.path.parent}: wait for it or stop it, or use another --study-dir."
+                f" {self.path.parent}: wait for it or stop it, or use another {self.folder_option}."
             )
         return (
             f"Another driver (pid {pid} on host {host}, since {holder.get('since')}) holds {self.path}: wait for it or"
-            f" stop it, or use another --study-dir; if no driver runs on {host} any more, delete {self.path}."
+            f" stop it, or use another {self.folder_option}; if no driver runs on {host} any more, delete {self.path}."
         )
 
 

@@ -1,0 +1,76 @@
+"""``python -m sb3_ersac.study tune`` and ``tuning-report``: rl-zoo3 -optimize workers on one journal, resumed."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import optuna
+import pytest
+import yaml
+
+from sb3_ersac.study.__main__ import main
+from sb3_ersac.study.tuning import TASK_ATTRIBUTE, WORKER_SEEDS, best_settings, tune, tuning_task
+from sb3_ersac.zoo import open_storage
+
+BUDGET = ["-n", "200", "--n-evaluations", "2", "--eval-episodes", "1", "--eval-envs", "1", "--n-startup-trials", "1"]
+
+
+def _study(tuning_dir) -> optuna.Study:
+    storage = open_storage(str(tuning_dir / "optuna.log"))
+    (name,) = optuna.get_all_study_names(storage)
+    return optuna.load_study(study_name=name, storage=storage)
+
+
+@pytest.mark.slow
+def test_tune_fills_the_study_resumes_it_and_reports_it(tmp_path):
+    tuning_dir, logs = tmp_path / "tuning", tmp_path / "logs"
+    common = ["--envs", "Pendulum-v1", *BUDGET, "--tuning-dir", str(tuning_dir), "--log-folder", str(logs)]
+    assert main(["tune", "--trials", "2", "--workers", "2", *common]) == 0
+    study = _study(tuning_dir)
+    assert study.study_name == "ersac_Pendulum-v1_n200_eval2x1_memory"
+    finished = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED)
+    assert len(study.get_trials(states=finished)) == 2
+    assert all(trial.user_attrs["search_space"] == "memory" for trial in study.trials)
+
+    # a worker stopped mid-trial leaves it RUNNING: the next tune marks it failed and fills the study up
+    stale = study.ask()
+    assert main(["tune", "--trials", "3", "--workers", "1", *common]) == 0
+    study = _study(tuning_dir)
+    assert study.trials[stale.number].state == optuna.trial.TrialState.FAIL
+    assert len(study.get_trials(states=finished)) == 3
+    assert study.user_attrs[WORKER_SEEDS] == [100, 101, 102]  # a new seed per worker, never one of 0-4
+    assert main(["tune", "--trials", "3", "--workers", "2", *common]) == 0  # full: nothing to do
+    assert len(_study(tuning_dir).trials) == 4
+
+    out = tmp_path / "report"
+    assert main(["tuning-report", "--tuning-dir", str(tuning_dir), "--out", str(out)]) == 0
+    folder = out / study.study_name
+    table = (folder / "trials.csv").read_text().splitlines()
+    assert table[0].startswith("trial,state,value,evaluations,duration_s,param_")
+    assert len(table) == 1 + 4
+    assert (folder / "history.png").stat().st_size > 0
+    block = (folder / "best.yml").read_text()
+    assert block.startswith("# tuned: 3 trials (") and "of 200 steps" in block
+    config = yaml.safe_load("default: &shared {learning_rate: 0.001}\n" + block)["Pendulum-v1"]
+    expected = {name: value for name, value in best_settings(study).items() if value is not None}
+    assert config == {"learning_rate": 0.001, **expected}
+
+
+def test_tune_refuses_to_resume_a_study_with_another_budget(tmp_path):
+    task = tuning_task("ersac", "Pendulum-v1", n_trials=2, n_timesteps=200, n_evaluations=2)
+    study = optuna.create_study(
+        storage=open_storage(str(tmp_path / "optuna.log")), study_name=task.study_name, direction="maximize"
+    )
+    study.set_user_attr(TASK_ATTRIBUTE, dataclasses.asdict(dataclasses.replace(task, n_startup_trials=10)))
+    with pytest.raises(ValueError, match="give the same budget to resume it"):
+        tune([task], tmp_path, workers=1, log_folder=str(tmp_path / "logs"))
+    with pytest.raises(ValueError, match="at least one worker process"):
+        tune([task], tmp_path, workers=0)
+
+
+def test_tuning_task_budgets():
+    assert tuning_task("ersac", "Hopper-v5").n_timesteps == 50_000
+    assert tuning_task("ersac", "InvertedPendulum-v5").n_timesteps == 10_000
+    with pytest.raises(ValueError, match="at least one trial"):
+        tuning_task("ersac", "Hopper-v5", n_trials=0)
+    assert main(["tuning-report", "--tuning-dir", "/nonexistent-tuning-dir"]) == 2
