@@ -116,15 +116,17 @@ def test_orientation_check_reports_each_runs_episode(tmp_path):
     assert second == f"{unfinished}: no final HalfCheetah-v5 model (unfinished, or trained elsewhere)"
 
 
-def test_update_cost_benchmark_times_sac_and_both_past_state_encoder_arrangements():
+def test_update_cost_benchmark_times_sac_its_wide_twin_and_both_past_state_encoder_arrangements():
     script = Path(__file__).resolve().parents[1] / "benchmarks" / "update_cost.py"
     small = ("--env", "Pendulum-v1", "--buffer-size", "500", "--learning-starts", "100", "--warm-up", "150")
     small += ("--batch-size", "32", "--repeats", "2", "--rounds", "2")
     done = subprocess.run([sys.executable, str(script), *small, "--json"], capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
     result = json.loads(done.stdout.strip().splitlines()[-1])
-    for name in ("sac", "ersac", "ersac_per_network"):
+    for name in ("sac", "sac_wide", "ersac", "ersac_per_network"):
         assert result[f"{name}_update_ms"] > 0 and len(result[f"{name}_update_ms_rounds"]) == 2
-    for name in ("ersac", "ersac_per_network"):  # the median of two paired differences is their mean
+    for name in ("sac_wide", "ersac", "ersac_per_network"):  # the median of two paired differences is their mean
         differences = np.subtract(result[f"{name}_update_ms_rounds"], result["sac_update_ms_rounds"])
         assert result[f"{name}_minus_sac_ms"] == pytest.approx(differences.mean(), abs=0.01)
+    differences = np.subtract(result["ersac_update_ms_rounds"], result["sac_wide_update_ms_rounds"])
+    assert result["ersac_minus_sac_wide_ms"] == pytest.approx(differences.mean(), abs=0.01)
