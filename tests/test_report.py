@@ -451,3 +451,25 @@ def test_the_intervals_are_the_same_whatever_numpys_global_state():
         results.append((stats.improvement_rows(pool, reps=200), stats.iqm_rows(pool, reps=200)))
         assert np.array_equal(np.random.get_state()[1], np.random.RandomState(global_seed).get_state()[1])
     assert results[0] == results[1]
+
+
+def test_compare_puts_one_variants_runs_of_two_studies_side_by_side(study, tmp_path):
+    from sb3_ersac.study.__main__ import main
+
+    root, _, _, results = study
+    new = tmp_path / "new"
+    rng = np.random.default_rng(1)
+    fresh = {seed: rng.normal(-50.0, 5.0, size=(4, 3)) for seed in (0, 1, 5)}  # seed 5: not in the old study
+    for seed, rewards in fresh.items():
+        write_run(new, "ersac", "ersac", "Pendulum-v1", seed, rewards, eta=0.1)
+    rows = report.comparison_rows(report.load_study(new), report.load_study(root), "ersac")
+    assert [row["seed"] for row in rows] == ["0", "1", "mean of 2"]
+    for row, seed in zip(rows, (0, 1)):
+        assert row["new_final"] == pytest.approx(final_of(fresh[seed]))
+        assert row["old_final"] == pytest.approx(final_of(results["Pendulum-v1", "ersac", seed]))
+        assert row["new_auc"] == pytest.approx(fresh[seed].mean())
+    assert rows[2]["old_final"] == pytest.approx((rows[0]["old_final"] + rows[1]["old_final"]) / 2)
+    out = tmp_path / "comparison.md"
+    assert main(["compare", "--study-dir", str(new), "--against", str(root), "--out", str(out)]) == 0
+    assert out.read_text().splitlines()[2].startswith(f"| Pendulum-v1 | 0 | 2k | {rows[0]['new_final']:.1f} |")
+    assert main(["compare", "--study-dir", str(new), "--against", str(root), "--variant", "sac"]) == 1

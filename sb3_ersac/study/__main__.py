@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import shlex
 import sys
+from pathlib import Path
 
 from sb3_ersac.study.runner import RunSpec, eta_variant, missing, parse_seeds, plan, run_study
 
@@ -100,6 +101,11 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="per task, only the seeds every variant of the task has finished (for a study stopped part-way)",
     )
+    compare = commands.add_parser("compare", help="one variant's runs in two studies, seed by seed")
+    compare.add_argument("--study-dir", required=True, help="the new runs")
+    compare.add_argument("--against", required=True, help="the study they are compared with")
+    compare.add_argument("--variant", default="ersac")
+    compare.add_argument("--out", default=None, help="write the Markdown table here (default: print it)")
     tune = commands.add_parser("tune", help="fill each task's tuning study up with rl-zoo3 -optimize workers")
     tune.add_argument("--algo", default="ersac")
     tune.add_argument("--envs", nargs="+", required=True)
@@ -149,6 +155,21 @@ def _report(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     return 0
 
 
+def _compare(args: argparse.Namespace) -> int:
+    from sb3_ersac.study.report import comparison_rows, format_comparison, load_study
+
+    rows = comparison_rows(load_study(args.study_dir), load_study(args.against), args.variant)
+    if not rows:
+        print(f"no {args.variant} run of {args.study_dir} has a run of the same task and seed in {args.against}.")
+        return 1
+    table = format_comparison(rows)
+    if args.out is None:
+        print(table, end="")
+    else:
+        Path(args.out).write_text(table)
+    return 0
+
+
 def _tuning_report(args: argparse.Namespace) -> int:
     from sb3_ersac.study.tuning import write_tuning_report
 
@@ -173,12 +194,14 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
 
-    if args.command == "tune":
-        return _tune(parser, args)
-    if args.command == "tuning-report":
-        return _tuning_report(args)
-    if args.command == "report":
-        return _report(parser, args)
+    handlers = {
+        "tune": lambda: _tune(parser, args),
+        "tuning-report": lambda: _tuning_report(args),
+        "report": lambda: _report(parser, args),
+        "compare": lambda: _compare(args),
+    }
+    if args.command in handlers:
+        return handlers[args.command]()
     specs = _specs(parser, args)
     todo = missing(specs, args.study_dir)
     if args.command == "status" or args.dry_run:

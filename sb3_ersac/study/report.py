@@ -20,7 +20,7 @@ from collections import defaultdict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import yaml
@@ -970,3 +970,42 @@ def _write_ablation_files(ablation: list[dict], out_dir: Path) -> list[Path]:
     (out_dir / "eta_ablation.md").write_text(format_eta_ablation(ablation))
     (out_dir / "eta_ablation_curve_mean.md").write_text(format_eta_ablation(ablation, "curve_"))
     return [*written, out_dir / "eta_ablation.md", out_dir / "eta_ablation_curve_mean.md"]
+
+
+def comparison_rows(new: list[StudyRun], old: list[StudyRun], variant: str) -> list[dict[str, Any]]:
+    """Per task and seed that both studies finished for ``variant``: final performance, mean over the curve (AUC)
+    and wall time of each, then one mean row per task over those seeds."""
+    older = {(run.env, run.seed): run for run in old if run.variant == variant}
+    rows: list[dict[str, Any]] = []
+    for env in _envs(new):
+        pairs = [(run, older[env, run.seed]) for run in new if run.variant == variant and (env, run.seed) in older]
+        task_rows: list[dict[str, Any]] = [
+            {
+                "env": env, "seed": str(a.seed), "n_timesteps": a.n_timesteps,
+                "new_final": a.final, "old_final": b.final, "new_auc": a.curve_mean, "old_auc": b.curve_mean,
+                "new_wall_s": a.info.get("wall_s"), "old_wall_s": b.info.get("wall_s"),
+            }
+            for a, b in pairs
+        ]  # fmt: skip
+        rows += task_rows
+        if len(task_rows) > 1:
+            means: dict[str, Any] = {"env": env, "seed": f"mean of {len(task_rows)}", "n_timesteps": pairs[0][0].n_timesteps}
+            for key in ("new_final", "old_final", "new_auc", "old_auc", "new_wall_s", "old_wall_s"):
+                values = [row[key] for row in task_rows]
+                means[key] = None if None in values else float(np.mean(values))
+            rows.append(means)
+    return rows
+
+
+def format_comparison(rows: list[dict]) -> str:
+    """:func:`comparison_rows` as a Markdown table."""
+    lines = [
+        "| task | seed | steps | final (new) | final (old) | AUC (new) | AUC (old) | wall h (new) | wall h (old) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for row in rows:
+        wall = [f"{row[key] / 3600:.2f}" if row.get(key) is not None else "" for key in ("new_wall_s", "old_wall_s")]
+        values = [f"{row[key]:.1f}" for key in ("new_final", "old_final", "new_auc", "old_auc")]
+        cells = [row["env"], row["seed"], _short_steps(int(row["n_timesteps"])), *values, *wall]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
