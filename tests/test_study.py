@@ -34,6 +34,7 @@ from sb3_ersac.study.runner import (
     parse_variant,
     plan,
     run_study,
+    train_command,
 )
 from sb3_ersac.study.wrappers import ScaleReward
 
@@ -289,3 +290,14 @@ def test_the_lock_of_a_dead_driver_on_this_host_is_taken_over(tmp_path, capsys):
     _lock_file(tmp_path, host=socket.gethostname(), pid=os.getppid(), pid_start="0", since="2026-01-01T00:00:00+00:00")
     with StudyLock(tmp_path):
         assert json.loads((tmp_path / LOCK_NAME).read_text())["pid"] == os.getpid()
+
+
+def test_the_reward_only_variant_trains_ersac_without_the_past_state_block(tmp_path):
+    (spec,) = plan(["ersac-reward-only"], ["Pendulum-v1"], [0], **TINY)
+    assert spec.algo == "ersac" and spec.eta == 0.5  # the task's eta: only the past-state block goes
+    command = train_command(spec, tmp_path, PARAMS, None)
+    done = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    model = ERSAC.load(tmp_path / "ersac" / "Pendulum-v1_1" / "Pendulum-v1.zip")
+    assert model.use_past_state is False and model.eta == 0.5
+    assert model.policy.observation_space.shape == model.observation_space.shape == (3,)

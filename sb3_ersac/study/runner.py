@@ -59,6 +59,8 @@ EXPANDED = ("ersac", "ertd3", "ertqc", "ercrossq")
 CODE_ROOT = Path(__file__).resolve().parents[2]  # the folder that holds the sb3_ersac package
 CONTROL = "sac-rscale"
 ETA_PREFIX = "ersac-eta"
+# The component ablation "past reward only": ERSAC's expanded reward, no past-state block in the observation.
+REWARD_ONLY = "ersac-reward-only"
 
 
 def parse_variant(variant: str) -> tuple[str, float | None]:
@@ -67,6 +69,8 @@ def parse_variant(variant: str) -> tuple[str, float | None]:
         return variant, None
     if variant == CONTROL:
         return "sac", None
+    if variant == REWARD_ONLY:
+        return "ersac", None
     if variant.startswith(ETA_PREFIX):
         try:
             eta = float(variant[len(ETA_PREFIX) :])
@@ -75,7 +79,7 @@ def parse_variant(variant: str) -> tuple[str, float | None]:
         if eta >= 0:
             return "ersac", eta
     raise ValueError(
-        f"Unknown variant {variant!r}: use one of {', '.join(ALGORITHMS)}, {CONTROL}, or {ETA_PREFIX}<value>"
+        f"Unknown variant {variant!r}: use one of {', '.join(ALGORITHMS)}, {CONTROL}, {REWARD_ONLY} or {ETA_PREFIX}<value>"
         f" (e.g. {ETA_PREFIX}0.25)."
     )
 
@@ -209,6 +213,8 @@ def train_command(spec: RunSpec, folder: Path, extra_params: Sequence[str], cont
     _, eta = parse_variant(spec.variant)
     if eta is not None:
         params.append(f"eta:{eta!r}")
+    if spec.variant == REWARD_ONLY:
+        params.append("use_past_state:False")
     if control_scale is not None:
         wrapper = {"sb3_ersac.study.wrappers.ScaleReward": {"scale": control_scale}}
         params.append(f"env_wrapper:{wrapper!r}")
