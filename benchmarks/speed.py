@@ -6,6 +6,7 @@
     python benchmarks/speed.py --device cuda
     python benchmarks/speed.py --fill 95000 --fill-from run/Hopper-v5.zip   # a real run's memory, not random actions
     python benchmarks/speed.py --retrieval-only --sizes 10000 100000 1000000   # the memory alone, per size
+    python benchmarks/speed.py --resident-only --fill 1000000 --buffer-size 1000000   # resident memory alone
 
 Both agents get the same settings (paper Table 2: batch 256, 256-256 networks, lr 1e-3,
 ent_coef auto_0.1; CrossQ: its own 2048-2048 critics and policy delay 3) and the same pre-filled
@@ -15,8 +16,10 @@ train in alternating chunks of env steps, so that machine drift hits both alike;
 second over all chunks.
 After the timed chunks it prices the parts of one env step for each agent (acting, storing the
 transition, acting then storing that state as training does, sampling a batch, one gradient step on a
-batch sampled beforehand), alternating the agents. It also reports what building and filling each agent
-added to the process's resident memory, and the totals with what the process held before either.
+batch sampled beforehand), alternating the agents. Last, the resident memory of each agent: a fresh process
+per agent builds it and fills it with ``--fill`` random-action transitions streamed from the env, and reports
+its resident set (``VmRSS``; ``VmHWM`` for the peak), so that only Python, torch, the env and that agent are
+in it, as in a process that trains the agent.
 """
 
 from __future__ import annotations
@@ -27,7 +30,10 @@ import ctypes
 import json
 import platform
 import resource
+import subprocess
+import sys
 import time
+from collections.abc import Iterable, Iterator, Sequence
 
 import gymnasium as gym
 import numpy as np
@@ -51,19 +57,29 @@ PAIRS = {
 }
 
 
-def random_transitions(env_id: str, n: int, seed: int) -> dict[str, np.ndarray]:
-    """``n`` transitions of random actions, stored as SB3's buffer stores them."""
+def stream_random_transitions(env_id: str, n: int, seed: int) -> Iterator[tuple[np.ndarray, ...]]:
+    """``n`` transitions of random actions, one at a time, as SB3's buffer stores them: ``(obs, next_obs,
+    action, reward, done, truncated)``."""
     env = make_vec_env(env_id, n_envs=1, seed=seed)
     env.action_space.seed(seed)
-    out = {key: [] for key in ("obs", "next_obs", "action", "reward", "done", "truncated")}
     obs = env.reset()
     for _ in range(n):
         action = np.array([env.action_space.sample()])
         next_obs, reward, done, infos = env.step(action)
         real_next = infos[0]["terminal_observation"][None] if done[0] else next_obs
-        for key, value in zip(out, (obs, real_next, action, reward, done, [infos[0].get("TimeLimit.truncated", False)])):
-            out[key].append(np.array(value))
+        yield obs, real_next, action, reward, done, np.array([infos[0].get("TimeLimit.truncated", False)])
         obs = next_obs
+
+
+TRANSITION_FIELDS = ("obs", "next_obs", "action", "reward", "done", "truncated")
+
+
+def random_transitions(env_id: str, n: int, seed: int) -> dict[str, np.ndarray]:
+    """``n`` transitions of random actions, stored as SB3's buffer stores them."""
+    out: dict[str, list[np.ndarray]] = {key: [] for key in TRANSITION_FIELDS}
+    for transition in stream_random_transitions(env_id, n, seed):
+        for key, value in zip(TRANSITION_FIELDS, transition):
+            out[key].append(np.array(value))
     return {key: np.stack(value) for key, value in out.items()}
 
 
@@ -93,29 +109,61 @@ def saved_transitions(path: str, env_id: str) -> dict[str, np.ndarray]:
     return {key: value[:, None] for key, value in columns.items()}  # (n, n_envs=1, ...), as random_transitions
 
 
-def prefill(model, data: dict[str, np.ndarray]) -> float:
-    """Add the transitions to the model's buffer; returns the seconds it took."""
+def prefill(model, data: dict[str, np.ndarray] | Iterable[tuple[np.ndarray, ...]]) -> float:
+    """Add the transitions (a dict of stacked arrays, or a stream of them) to the model's buffer; returns the
+    seconds it took."""
     start = time.perf_counter()
     buffer = model.replay_buffer
     memory = getattr(buffer, "memory", None)
     context = memory.deferred_cache_updates() if memory is not None else contextlib.nullcontext()
+    rows = zip(*(data[key] for key in TRANSITION_FIELDS)) if isinstance(data, dict) else data
     with context:
-        for i in range(len(data["obs"])):
-            infos = [{"TimeLimit.truncated": bool(data["truncated"][i][0])}]
-            buffer.add(data["obs"][i], data["next_obs"][i], data["action"][i], data["reward"][i], data["done"][i], infos)
+        for obs, next_obs, action, reward, done, truncated in rows:
+            infos = [{"TimeLimit.truncated": bool(truncated[0])}]
+            buffer.add(obs, next_obs, action, reward, done, infos)
     return time.perf_counter() - start
 
 
-def resident_mb() -> float:
-    """This process's resident set now (``VmRSS``), in MiB; the peak where ``/proc`` is missing."""
+def resident_mb(field: str = "VmRSS") -> float:
+    """This process's resident set now (``VmRSS``) or at its peak (``VmHWM``), in MiB; the peak where ``/proc``
+    is missing."""
     try:
         with open("/proc/self/status") as status:
             for line in status:
-                if line.startswith("VmRSS:"):
+                if line.startswith(field + ":"):
                     return int(line.split()[1]) / 1024
     except OSError:
         pass
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def resident_memory_of(name: str, args: argparse.Namespace) -> dict[str, float]:
+    """The resident memory of a process that builds one agent and fills it with ``args.fill`` random-action
+    transitions, streamed, so that nothing but Python, torch, the env and the agent is resident: what a process
+    training that agent alone holds (the figure of the resident-memory target). In MiB, now and at the peak."""
+    model = make_agent(name, args)
+    prefill(model, stream_random_transitions(args.env, args.fill, args.seed))
+    return {"rss_mb": resident_mb(), "peak_rss_mb": resident_mb("VmHWM")}
+
+
+def resident_memory(names: Sequence[str], args: argparse.Namespace, threshold: int) -> dict[str, float]:
+    """:func:`resident_memory_of` each agent, each in a fresh process (one at a time), with the same settings."""
+    settings = ["--env", args.env, "--buffer-size", str(args.buffer_size), "--fill", str(args.fill)]
+    settings += ["--batch-size", str(args.batch_size), "--learning-starts", str(args.learning_starts), "--eta", str(args.eta)]
+    settings += ["--base", args.base, "--device", args.device, "--threads", str(args.threads), "--seed", str(args.seed)]
+    settings += ["--mmap-threshold", str(threshold)]
+    figures = {}
+    for name in names:
+        done = subprocess.run(
+            [sys.executable, __file__, *settings, "--resident-of", name], capture_output=True, text=True, check=False
+        )
+        if done.returncode != 0:
+            raise RuntimeError(f"measuring the resident memory of {name} failed:\n{done.stderr[-3000:]}")
+        child = json.loads(done.stdout.strip().splitlines()[-1])
+        figures[f"{name}_rss_mb"], figures[f"{name}_peak_rss_mb"] = child["rss_mb"], child["peak_rss_mb"]
+    base, expanded = names
+    figures["rss_ratio"] = figures[f"{expanded}_rss_mb"] / figures[f"{base}_rss_mb"]
+    return figures
 
 
 def memory_mb(memory: EpisodicMemory) -> float:
@@ -188,36 +236,34 @@ def time_parts(
     return {name: float(np.median(values)) for name, values in times.items()}
 
 
-def build_agents(args: argparse.Namespace) -> tuple[dict, dict[str, float]]:
-    """Both agents of the pair; the resident memory (MiB) of the process before them (``before``, after a small
-    pair built once for the one-off costs) and what building each added."""
+def make_agent(name: str, args: argparse.Namespace, buffer_size: int | None = None):
+    """The pair's base (``args.base``) or expanded agent, with the shared settings."""
     base_class, expanded_name, settings = PAIRS[args.base]
+    shared = dict(
+        learning_rate=1e-3,
+        buffer_size=args.buffer_size if buffer_size is None else buffer_size,
+        learning_starts=args.learning_starts,
+        batch_size=args.batch_size,
+        device=args.device,
+        seed=args.seed,
+        # a fresh dict each time: SB3 writes into policy_kwargs
+        **{key: dict(value) if isinstance(value, dict) else value for key, value in settings.items()},
+    )
+    if name == args.base:
+        return base_class()("MlpPolicy", args.env, **shared)
+    return getattr(sb3_ersac, expanded_name)("MlpPolicy", args.env, eta=args.eta, **shared)
 
-    def shared(buffer_size: int = args.buffer_size) -> dict:  # a fresh dict each time: SB3 writes into policy_kwargs
-        return dict(
-            learning_rate=1e-3,
-            buffer_size=buffer_size,
-            learning_starts=args.learning_starts,
-            batch_size=args.batch_size,
-            device=args.device,
-            seed=args.seed,
-            **{key: dict(value) if isinstance(value, dict) else value for key, value in settings.items()},
-        )
 
-    makers = {
-        args.base: lambda **size: base_class()("MlpPolicy", args.env, **shared(**size)),
-        expanded_name.lower(): lambda **size: getattr(sb3_ersac, expanded_name)(
-            "MlpPolicy", args.env, eta=args.eta, **shared(**size)
-        ),
-    }
-    for make in makers.values():  # one-off costs first (torch's first layers, the env's first build, the kernels)
-        make(buffer_size=10)
-    models, added = {}, {"before": resident_mb()}
-    for name, make in makers.items():
-        start = resident_mb()
-        models[name] = make()
-        added[name] = resident_mb() - start
-    return models, added
+def agent_names(args: argparse.Namespace) -> tuple[str, str]:
+    return args.base, PAIRS[args.base][1].lower()
+
+
+def build_agents(args: argparse.Namespace) -> dict:
+    """Both agents of the pair, after a small pair built once for the one-off costs (torch's first layers, the
+    env's first build, the kernels)."""
+    for name in agent_names(args):
+        make_agent(name, args, buffer_size=10)
+    return {name: make_agent(name, args) for name in agent_names(args)}
 
 
 def train_benchmark(args: argparse.Namespace) -> dict:
@@ -226,11 +272,8 @@ def train_benchmark(args: argparse.Namespace) -> dict:
         data = {key: value[: args.fill] for key, value in saved.items()}
     else:
         data = random_transitions(args.env, args.fill, args.seed) if args.fill else None
-    base, expanded = args.base, PAIRS[args.base][1].lower()
-    # Resident memory of each agent: what building and filling it added to the process (both are built, then
-    # both filled, in the same order), and that plus what the process held before either (Python, torch, the
-    # env): what a process training that agent alone would hold.
-    models, rss = build_agents(args)
+    base, expanded = agent_names(args)
+    models = build_agents(args)
     # transitions for pricing the parts: new keys, each stored once (two store timings in each of the rounds);
     # random ones from a seed the fill did not use, or the saved run's next ones after the fill
     part_rounds = 3
@@ -242,9 +285,7 @@ def train_benchmark(args: argparse.Namespace) -> dict:
         )
     fill_seconds = {}
     for name, model in models.items():
-        start = resident_mb()
         fill_seconds[name] = prefill(model, data) if data else 0.0
-        rss[name] += resident_mb() - start
     if not args.from_scratch:
         for model in models.values():
             model.learn(args.chunk, reset_num_timesteps=False)  # warm-up: env reset, first updates
@@ -282,13 +323,7 @@ def train_benchmark(args: argparse.Namespace) -> dict:
         "expanded_prefill_s": fill_seconds[expanded],
         "memory_mb": memory_mb(memory),
         "memory_reads_the_buffers_arrays": memory.transitions.bound,
-        "rss_before_mb": rss["before"],
-        f"{base}_rss_added_mb": rss[base],
-        f"{expanded}_rss_added_mb": rss[expanded],
-        f"{base}_rss_mb": rss["before"] + rss[base],
-        f"{expanded}_rss_mb": rss["before"] + rss[expanded],
-        "rss_ratio": (rss["before"] + rss[expanded]) / (rss["before"] + rss[base]),
-        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "benchmark_peak_rss_mb": resident_mb("VmHWM"),
         **parts,
     }
     return result
@@ -358,7 +393,7 @@ def pin_mmap_threshold(size: int) -> bool:
     return bool(libc.mallopt(-3, size))  # -3: M_MMAP_THRESHOLD
 
 
-def main() -> None:
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="Hopper-v5")
     parser.add_argument("--buffer-size", type=int, default=100_000)
@@ -391,19 +426,48 @@ def main() -> None:
         default=None,
         help="pin glibc's mmap threshold at this many bytes (0: glibc's default; default: 1 MiB from 300 000 stored keys)",
     )
+    parser.add_argument("--no-resident", action="store_true", help="skip the resident-memory processes")
+    parser.add_argument(
+        "--resident-only", action="store_true", help="only the resident memory of each agent (not timed: any load will do)"
+    )
+    parser.add_argument("--resident-of", default=None, help=argparse.SUPPRESS)  # the child of resident_memory
     parser.add_argument("--json", action="store_true", help="print one JSON object")
-    args = parser.parse_args()
+    return parser
+
+
+def benchmark(args: argparse.Namespace, threshold: int) -> dict:
+    """The result of the benchmark the arguments ask for."""
+    if args.resident_only:
+        base, expanded = agent_names(args)
+        result: dict = {"env": args.env, "stored_transitions": min(args.fill, args.buffer_size), "base": base}
+        result |= {"expanded": expanded, "buffer_size": args.buffer_size, **resident_memory((base, expanded), args, threshold)}
+    else:
+        result = retrieval_benchmark(args) if args.retrieval_only else train_benchmark(args)
+    if not (args.retrieval_only or args.no_resident or args.resident_only):
+        result.update(resident_memory(agent_names(args), args, threshold))
+    return result
+
+
+def main() -> None:
+    args = build_parser().parse_args()
     th.set_num_threads(args.threads)
     largest = max(args.sizes) if args.retrieval_only else args.fill
     threshold = args.mmap_threshold if args.mmap_threshold is not None else (1 << 20 if largest >= 300_000 else 0)
     pinned = threshold > 0 and pin_mmap_threshold(threshold)
+    if args.resident_of is not None:
+        print(json.dumps(resident_memory_of(args.resident_of, args)))
+        return
 
-    result = retrieval_benchmark(args) if args.retrieval_only else train_benchmark(args)
+    result = benchmark(args, threshold)
     result["mmap_threshold"] = threshold if pinned else None
-    if args.json:
+    if args.json or args.resident_only:
         print(json.dumps(result))
         return
-    if args.retrieval_only:
+    print_result(result, args.retrieval_only)
+
+
+def print_result(result: dict, retrieval_only: bool) -> None:
+    if retrieval_only:
         for n, row in result["sizes"].items():
             print(f"N={n:>8}: " + ", ".join(f"{k} {v:.3f}" for k, v in row.items()))
         return
@@ -423,14 +487,14 @@ def main() -> None:
         )
     print(
         f"retrieval per update: {result['retrieval_ms_per_update']:.2f} ms; memory {result['memory_mb']:.1f} MB; "
-        f"peak RSS {result['peak_rss_mb']:.0f} MB; {names[1]} prefill {result['expanded_prefill_s']:.1f} s"
+        f"{names[1]} prefill {result['expanded_prefill_s']:.1f} s"
     )
-    print(
-        f"resident: {result['rss_before_mb']:.0f} MiB before the agents; "
-        f"{names[0]} +{result[f'{names[0]}_rss_added_mb']:.0f}, {names[1]} +{result[f'{names[1]}_rss_added_mb']:.0f} MiB "
-        "(built and filled); ratio of the totals "
-        f"{result['rss_ratio']:.3f}"
-    )
+    if "rss_ratio" in result:
+        print(
+            f"resident memory of a process with one agent, built and filled: {names[0]} "
+            f"{result[f'{names[0]}_rss_mb']:.0f} MiB, {names[1]} {result[f'{names[1]}_rss_mb']:.0f} MiB, "
+            f"ratio {result['rss_ratio']:.3f}"
+        )
 
 
 if __name__ == "__main__":

@@ -28,7 +28,8 @@ def test_training_benchmark_reports_both_agents_and_their_ratio():
     for name in ("sac", "ersac"):
         for part in ("act", "store", "act_store", "sample", "update"):
             assert result[f"{name}_{part}_ms"] > 0
-        assert result[f"{name}_rss_mb"] == pytest.approx(result["rss_before_mb"] + result[f"{name}_rss_added_mb"])
+        assert result[f"{name}_peak_rss_mb"] >= result[f"{name}_rss_mb"] > 100  # Python, torch, the env, the agent
+    assert result["rss_ratio"] == pytest.approx(result["ersac_rss_mb"] / result["sac_rss_mb"])
     assert result["memory_reads_the_buffers_arrays"] and result["memory_mb"] > 0
 
 
