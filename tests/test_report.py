@@ -462,8 +462,15 @@ def test_compare_puts_one_variants_runs_of_two_studies_side_by_side(study, tmp_p
     fresh = {seed: rng.normal(-50.0, 5.0, size=(4, 3)) for seed in (0, 1, 5)}  # seed 5: not in the old study
     for seed, rewards in fresh.items():
         write_run(new, "ersac", "ersac", "Pendulum-v1", seed, rewards, eta=0.1)
+    write_run(new, "ersac", "ersac", "MountainCarContinuous-v0", 2, rng.normal(5.0, 1.0, size=(4, 3)), eta=0.1)
     rows = report.comparison_rows(report.load_study(new), report.load_study(root), "ersac")
-    assert [row["seed"] for row in rows] == ["0", "1", "mean of 2"]
+    assert [(row["env"], row["seed"]) for row in rows] == [
+        ("MountainCarContinuous-v0", "2"),
+        ("Pendulum-v1", "0"),
+        ("Pendulum-v1", "1"),
+        ("Pendulum-v1", "mean of 2"),
+    ]
+    rows = rows[1:]
     for row, seed in zip(rows, (0, 1)):
         assert row["new_final"] == pytest.approx(final_of(fresh[seed]))
         assert row["old_final"] == pytest.approx(final_of(results["Pendulum-v1", "ersac", seed]))
@@ -471,5 +478,5 @@ def test_compare_puts_one_variants_runs_of_two_studies_side_by_side(study, tmp_p
     assert rows[2]["old_final"] == pytest.approx((rows[0]["old_final"] + rows[1]["old_final"]) / 2)
     out = tmp_path / "comparison.md"
     assert main(["compare", "--study-dir", str(new), "--against", str(root), "--out", str(out)]) == 0
-    assert out.read_text().splitlines()[2].startswith(f"| Pendulum-v1 | 0 | 2k | {rows[0]['new_final']:.1f} |")
+    assert out.read_text().splitlines()[3].startswith(f"| Pendulum-v1 | 0 | 2k | {rows[0]['new_final']:.1f} |")
     assert main(["compare", "--study-dir", str(new), "--against", str(root), "--variant", "sac"]) == 1

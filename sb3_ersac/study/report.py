@@ -978,7 +978,8 @@ def comparison_rows(new: list[StudyRun], old: list[StudyRun], variant: str) -> l
     older = {(run.env, run.seed): run for run in old if run.variant == variant}
     rows: list[dict[str, Any]] = []
     for env in _envs(new):
-        pairs = [(run, older[env, run.seed]) for run in new if run.variant == variant and (env, run.seed) in older]
+        mine = [run for run in new if run.variant == variant and run.env == env and (env, run.seed) in older]
+        pairs = [(run, older[env, run.seed]) for run in mine]
         task_rows: list[dict[str, Any]] = [
             {
                 "env": env, "seed": str(a.seed), "n_timesteps": a.n_timesteps,
