@@ -114,3 +114,11 @@ def test_the_committed_tables_are_what_the_report_writes_from_the_committed_runs
     assert (RESULTS / "table_final.md").read_text() == report.format_table(rows, variants, "final_")
     assert (RESULTS / "table.md").read_text() == report.format_table(rows, variants)
     assert (RESULTS / "table_curve_mean.md").read_text() == report.format_table(rows, variants, "curve_")
+
+
+def test_the_committed_validation_table_is_what_compare_writes_from_the_committed_runs():
+    from sb3_ersac.study import report
+
+    rows = report.comparison_rows(report.load_study(RESULTS / "validation"), report.load_study(RESULTS / "study"), "ersac")
+    assert (RESULTS / "validation" / "comparison.md").read_text() == report.format_comparison(rows)
+    assert "results/validation/comparison.md" in (DOCS / "results.md").read_text()
