@@ -68,6 +68,24 @@ def test_tune_refuses_to_resume_a_study_with_another_budget(tmp_path):
         tune([task], tmp_path, workers=0)
 
 
+@pytest.mark.slow
+def test_tune_keeps_every_worker_busy_across_tasks_and_stops_a_failing_one(tmp_path):
+    budget = dict(n_evaluations=2, eval_episodes=1, eval_envs=1, n_startup_trials=1)
+    tasks = [
+        tuning_task("ersac", "Pendulum-v1", n_trials=3, n_timesteps=200, **budget),
+        tuning_task("ersac", "MountainCarContinuous-v0", n_trials=1, n_timesteps=200, **budget),
+        tuning_task("ersac", "NoSuchEnv-v0", n_trials=2, n_timesteps=200, **budget),
+    ]
+    assert tune(tasks, tmp_path, workers=2, log_folder=str(tmp_path / "logs")) == 1  # the task of no env
+    storage = open_storage(str(tmp_path / "optuna.log"))
+    finished = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED)
+    for task, expected in zip(tasks, (3, 1, 0)):
+        study = optuna.load_study(study_name=task.study_name, storage=storage)
+        assert len(study.get_trials(states=finished)) == expected
+    bad = optuna.load_study(study_name=tasks[2].study_name, storage=storage)
+    assert len(bad.user_attrs[WORKER_SEEDS]) == 1  # no second worker after the first failed
+
+
 def test_tuning_task_budgets():
     assert tuning_task("ersac", "Hopper-v5").n_timesteps == 50_000
     assert tuning_task("ersac", "InvertedPendulum-v5").n_timesteps == 10_000

@@ -21,6 +21,7 @@ import math
 import os
 import subprocess
 import sys
+import time
 import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -110,52 +111,76 @@ def _new_worker_seeds(study: Any, n: int) -> list[int]:
     return seeds
 
 
-def tune(tasks: Sequence[TuningTask], tuning_dir: str | Path, workers: int = 2, log_folder: str = "logs/tuning") -> int:
-    """Fill each task's study up to its trials, ``workers`` rl-zoo3 processes at a time (one torch thread each);
-    returns the number of workers that failed."""
+def _open_study(storage: Any, storage_path: str, task: TuningTask) -> Any:
+    """The task's study, created if new; refuses one recorded with another budget, and marks its stale trials
+    failed."""
     import optuna
 
+    study = optuna.create_study(storage=storage, study_name=task.study_name, direction="maximize", load_if_exists=True)
+    recorded = study.user_attrs.get(TASK_ATTRIBUTE)
+    if recorded is not None and _budget(recorded) != _budget(dataclasses.asdict(task)):
+        raise ValueError(
+            f"{task.study_name} in {storage_path} was tuned with {_budget(recorded)}, not "
+            f"{_budget(dataclasses.asdict(task))}: give the same budget to resume it (--trials may grow), or "
+            "another --tuning-dir for a new study."
+        )
+    study.set_user_attr(TASK_ATTRIBUTE, dataclasses.asdict(task))
+    stale = _fail_stale_trials(study)
+    print(
+        f"{task.study_name}: {_finished(study)} of {task.n_trials} trials finished"
+        + (f", {stale} left running by a stopped worker marked failed" if stale else ""),
+        flush=True,
+    )
+    return study
+
+
+def tune(tasks: Sequence[TuningTask], tuning_dir: str | Path, workers: int = 2, log_folder: str = "logs/tuning") -> int:
+    """Fill each task's study up to its trials with ``workers`` rl-zoo3 processes at a time (one torch thread
+    each), in the order given: a process that ends is replaced by one on the first task whose study still needs
+    trials beyond those its other workers are running, so no core idles at a task's end. A task whose worker
+    fails gets no new worker. Returns the number of tasks whose worker failed."""
     tuning_dir = Path(tuning_dir)
     if workers < 1:
         raise ValueError(f"tune needs at least one worker process, got {workers}.")
-    failed = 0
+    failed: set[TuningTask] = set()
     with StudyLock(tuning_dir, folder_option="--tuning-dir"):
         storage_path = str((tuning_dir / JOURNAL).resolve())
         storage = open_storage(storage_path)
-        for task in tasks:
-            study = optuna.create_study(storage=storage, study_name=task.study_name, direction="maximize", load_if_exists=True)
-            recorded = study.user_attrs.get(TASK_ATTRIBUTE)
-            if recorded is not None and _budget(recorded) != _budget(dataclasses.asdict(task)):
-                raise ValueError(
-                    f"{task.study_name} in {storage_path} was tuned with {_budget(recorded)}, not "
-                    f"{_budget(dataclasses.asdict(task))}: give the same budget to resume it (--trials may grow), or "
-                    "another --tuning-dir for a new study."
-                )
-            study.set_user_attr(TASK_ATTRIBUTE, dataclasses.asdict(task))
-            stale = _fail_stale_trials(study)
-            done = _finished(study)
-            print(
-                f"{task.study_name}: {done} of {task.n_trials} trials finished"
-                + (f", {stale} left running by a stopped worker marked failed" if stale else ""),
-                flush=True,
-            )
-            if done >= task.n_trials:
-                continue
-            logs = Path(log_folder, task.study_name)
-            logs.mkdir(parents=True, exist_ok=True)
-            environment = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-            processes = []
-            for seed in _new_worker_seeds(study, min(workers, task.n_trials - done)):
+        studies = {task: _open_study(storage, storage_path, task) for task in tasks}
+        environment = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+        running: list[tuple[TuningTask, int, subprocess.Popen]] = []
+
+        def next_task() -> TuningTask | None:
+            for task in tasks:
+                busy = sum(1 for other, _, _ in running if other == task)
+                if task not in failed and _finished(studies[task]) + busy < task.n_trials:
+                    return task
+            return None
+
+        while True:
+            while len(running) < workers and (task := next_task()) is not None:
+                (seed,) = _new_worker_seeds(studies[task], 1)
+                logs = Path(log_folder, task.study_name)
+                logs.mkdir(parents=True, exist_ok=True)
                 with open(logs / f"worker-{seed}.log", "w") as output:
                     command = task.command(storage_path, str(logs), seed)
                     process = subprocess.Popen(command, stdout=output, stderr=subprocess.STDOUT, env=environment)
-                processes.append((seed, process))
-            for seed, process in processes:
-                if process.wait() != 0:
-                    failed += 1
-                    print(f"{task.study_name}: worker {seed} failed (exit {process.returncode}); see {logs}/worker-{seed}.log")
-            print(f"{task.study_name}: {_finished(study)} of {task.n_trials} trials finished", flush=True)
-    return failed
+                running.append((task, seed, process))
+            if not running:
+                break
+            time.sleep(1.0)
+            for entry in [entry for entry in running if entry[2].poll() is not None]:
+                running.remove(entry)
+                task, seed, process = entry
+                if process.returncode != 0:
+                    failed.add(task)
+                    print(
+                        f"{task.study_name}: worker {seed} failed (exit {process.returncode}); see "
+                        f"{Path(log_folder, task.study_name)}/worker-{seed}.log",
+                        flush=True,
+                    )
+                print(f"{task.study_name}: {_finished(studies[task])} of {task.n_trials} trials finished", flush=True)
+    return len(failed)
 
 
 # ----------------------------------------------------------------------------------------------------- report
