@@ -1,7 +1,6 @@
 # ER-CrossQ for rl-zoo3: the default config of `python -m rl_zoo3.train --algo ercrossq --env <task>`.
-# crossq.yml's settings plus ERSAC's memory settings of ersac.yml.
-# The memory settings are the paper's (K 2, key 10, d 2, eta per task), untuned for this algorithm: a tuned
-# block of ersac.yml is ERSAC's alone and is not copied here.
+# crossq.yml's settings plus the paper's memory settings (K 2, key 10, d 2, eta per task), untuned for this
+# algorithm: a tuned block of ersac.yml is ERSAC's alone and is not copied here.
 default: &shared
   n_timesteps: !!float 1e5
   policy: 'MlpPolicy'

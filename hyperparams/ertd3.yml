@@ -1,8 +1,7 @@
 # ER-TD3 for rl-zoo3: the default config of `python -m rl_zoo3.train --algo ertd3 --env <task>`.
 # TD3's settings of td3.yml (the paper's shared Table 2 settings, TD3's learning rate 3e-4, Gaussian action
-# noise 0.1) plus ERSAC's memory settings of ersac.yml (eta 0.25 on Hopper, 1.0 on LunarLander, 0.5 otherwise).
-# The memory settings are the paper's (K 2, key 10, d 2, eta per task), untuned for this algorithm: a tuned
-# block of ersac.yml is ERSAC's alone and is not copied here.
+# noise 0.1) plus the paper's memory settings (K 2, key 10, d 2; eta 0.25 on Hopper, 1.0 on LunarLander, 0.5
+# otherwise), untuned for this algorithm: a tuned block of ersac.yml is ERSAC's alone and is not copied here.
 # The comparison: --algo td3 --conf-file <sb3_ersac/hyperparams/td3.yml>, the same settings without the memory.
 default: &shared
   n_timesteps: !!float 1e5
