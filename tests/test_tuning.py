@@ -9,7 +9,7 @@ import pytest
 import yaml
 
 from sb3_ersac.study.__main__ import main
-from sb3_ersac.study.tuning import TASK_ATTRIBUTE, WORKER_SEEDS, best_settings, tune, tuning_task
+from sb3_ersac.study.tuning import TASK_ATTRIBUTE, WORKER_SEEDS, best_settings, tune, tuning_task, yaml_block
 from sb3_ersac.zoo import open_storage
 
 BUDGET = ["-n", "200", "--n-evaluations", "2", "--eval-episodes", "1", "--eval-envs", "1", "--n-startup-trials", "1"]
@@ -92,3 +92,18 @@ def test_tuning_task_budgets():
     with pytest.raises(ValueError, match="at least one trial"):
         tuning_task("ersac", "Hopper-v5", n_trials=0)
     assert main(["tuning-report", "--tuning-dir", "/nonexistent-tuning-dir"]) == 2
+
+
+def test_the_yaml_block_says_when_trials_tie_at_the_best_value():
+    task = tuning_task("ersac", "InvertedPendulum-v5", n_trials=3)
+    study = optuna.create_study(direction="maximize")
+    study.set_user_attr(TASK_ATTRIBUTE, dataclasses.asdict(task))
+    for eta, value in ((0.5, 1000.0), (1.0, 1000.0), (1.5, 300.0)):
+        study.add_trial(
+            optuna.trial.create_trial(
+                params={"eta": eta}, distributions={"eta": optuna.distributions.FloatDistribution(0, 2)}, value=value
+            )
+        )
+    block = yaml_block(study)
+    assert block.splitlines()[0].endswith("best 1000.0 (trial 0; 2 trials tie, optuna keeps the first)")
+    assert yaml.safe_load("default: &shared {}\n" + block)["InvertedPendulum-v5"] == {"eta": 0.5}

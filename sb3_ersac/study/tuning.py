@@ -221,8 +221,10 @@ def yaml_block(study: Any) -> str:
     comment = (
         f"# tuned: {states.count(TrialState.COMPLETE) + states.count(TrialState.PRUNED)} trials "
         f"({states.count(TrialState.PRUNED)} pruned) of {n_timesteps} steps, study {study.study_name}; "
-        f"objective: {OBJECTIVE}; best {best.value:.1f} (trial {best.number})"
+        f"objective: {OBJECTIVE}; best {best.value:.1f} (trial {best.number}"
     )
+    ties = sum(1 for trial in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)) if trial.value == best.value)
+    comment += f"; {ties} trials tie, optuna keeps the first)" if ties > 1 else ")"
     lines = [comment, f"{env}:", "  <<: *shared"]
     for name, value in best_settings(study).items():
         if name == "replay_buffer_kwargs":
