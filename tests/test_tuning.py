@@ -53,7 +53,7 @@ def test_tune_fills_the_study_resumes_it_and_reports_it(tmp_path):
     assert block.startswith("# tuned: 3 trials (") and "of 200 steps" in block
     config = yaml.safe_load("default: &shared {learning_rate: 0.001}\n" + block)["Pendulum-v1"]
     expected = {name: value for name, value in best_settings(study).items() if value is not None}
-    assert config == {"learning_rate": 0.001, **expected}
+    assert config == {"learning_rate": 0.001, "n_timesteps": 20000, **expected}  # Pendulum's own 20 000 steps kept
 
 
 def test_tune_refuses_to_resume_a_study_with_another_budget(tmp_path):
@@ -106,4 +106,5 @@ def test_the_yaml_block_says_when_trials_tie_at_the_best_value():
         )
     block = yaml_block(study)
     assert block.splitlines()[0].endswith("best 1000.0 (trial 0; 2 trials tie, optuna keeps the first)")
-    assert yaml.safe_load("default: &shared {}\n" + block)["InvertedPendulum-v5"] == {"eta": 0.5}
+    # the packaged block's own 20 000 steps stay; the tuned eta replaces the shared one
+    assert yaml.safe_load("default: &shared {}\n" + block)["InvertedPendulum-v5"] == {"n_timesteps": 20000, "eta": 0.5}

@@ -210,8 +210,22 @@ def best_settings(study: Any) -> dict[str, Any]:
     return convert_params(dict(study.best_trial.params))
 
 
+def _own_settings(algo: str, env: str) -> dict[str, Any]:
+    """The settings the packaged ``<algo>.yml`` gives ``env`` beyond its shared ``default`` block (the task's own
+    ``n_timesteps``, say), which a tuned block keeps."""
+    import yaml
+
+    from sb3_ersac.zoo import hyperparams_path
+
+    with open(hyperparams_path(algo)) as file:
+        config = yaml.safe_load(file)
+    shared, block = config.get("default", {}), config.get(env, {})
+    return {name: value for name, value in block.items() if shared.get(name) != value}
+
+
 def yaml_block(study: Any) -> str:
-    """The task's block of ``ersac.yml`` with the best trial's settings and a one-line provenance comment."""
+    """The task's block of ``ersac.yml``: the packaged block's own settings with the best trial's settings over
+    them, and a one-line provenance comment."""
     from optuna.trial import TrialState
 
     task = study.user_attrs[TASK_ATTRIBUTE]
@@ -226,7 +240,8 @@ def yaml_block(study: Any) -> str:
     ties = sum(1 for trial in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)) if trial.value == best.value)
     comment += f"; {ties} trials tie, optuna keeps the first)" if ties > 1 else ")"
     lines = [comment, f"{env}:", "  <<: *shared"]
-    for name, value in best_settings(study).items():
+    settings = {**_own_settings(task["algo"], env), **best_settings(study)}
+    for name, value in settings.items():
         if name == "replay_buffer_kwargs":
             value = "dict(" + ", ".join(f"{key}={item!r}" for key, item in value.items()) + ")"
             lines.append(f'  {name}: "{value}"')
