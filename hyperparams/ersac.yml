@@ -1,7 +1,9 @@
 # ERSAC for rl-zoo3: the default config of `python -m rl_zoo3.train --algo ersac --env <task>`
 # (a --conf-file of your own always wins). Shared settings: the paper's Table 2, identical in
 # sac.yml, td3.yml and ddpg.yml (Adam is SB3's optimizer for all four).
-# `default` is the shared block and rl-zoo3's fallback for tasks not listed here.
+# `default` is the shared block and rl-zoo3's fallback for tasks not listed here. A task block under a
+# "# tuned:" line holds the best trial of its tuning study (docs/results/tuning/, python -m sb3_ersac.study
+# tune); the others hold the paper's memory settings.
 default: &shared
   n_timesteps: !!float 1e5
   policy: 'MlpPolicy'
@@ -31,9 +33,18 @@ HalfCheetah-v5:
 Walker2d-v5:
   <<: *shared
 
+# tuned: 16 trials (8 pruned) of 10000 steps, study ersac_InvertedPendulum-v5_n10000_eval10x10_memory; objective: mean return of the last evaluation (at the trial's last step); best 1000.0 (trial 2; 4 trials tie, optuna keeps the first)
 InvertedPendulum-v5:
   <<: *shared
   n_timesteps: 20000
+  eta: 0.5013904582767919
+  n_neighbors: 3
+  trajectory_length: 5
+  key_dim: 4
+  past_features_dim: 16
+  return_horizon: 'episode'
+  neighbor_weighting: 'softmin'
+  replay_buffer_kwargs: "dict(temperature=0.09685979037666147)"
 
 Pusher-v5:
   <<: *shared

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import optuna
 import pytest
@@ -108,3 +109,18 @@ def test_the_yaml_block_says_when_trials_tie_at_the_best_value():
     assert block.splitlines()[0].endswith("best 1000.0 (trial 0; 2 trials tie, optuna keeps the first)")
     # the packaged block's own 20 000 steps stay; the tuned eta replaces the shared one
     assert yaml.safe_load("default: &shared {}\n" + block)["InvertedPendulum-v5"] == {"n_timesteps": 20000, "eta": 0.5}
+
+
+def test_every_tuned_block_of_ersac_yml_is_its_committed_studys_best_trial():
+    from sb3_ersac.zoo import hyperparams_path
+
+    config = hyperparams_path("ersac").read_text()
+    tuning = Path(__file__).resolve().parents[1] / "docs" / "results" / "tuning"
+    blocks = [line for line in config.splitlines() if line.startswith("# tuned:")]
+    assert blocks, "ersac.yml has no tuned block"
+    storage = open_storage(str(tuning / "optuna.log"))
+    for comment in blocks:
+        name = comment.split(", study ")[1].split(";")[0]
+        best = (tuning / name / "best.yml").read_text()
+        assert best in config  # the comment and the block, as tuning-report wrote them
+        assert best == yaml_block(optuna.load_study(study_name=name, storage=storage))  # and as the study says now

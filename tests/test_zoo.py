@@ -8,6 +8,7 @@ import argparse
 import importlib.metadata
 import importlib.util
 import inspect
+import itertools
 import json
 import os
 import subprocess
@@ -411,10 +412,19 @@ def test_packaged_configs_share_the_paper_settings():
             if algo in ("ersac", "sac"):
                 assert entry["ent_coef"] == "auto_0.1"
     eta = {"Hopper-v5": 0.25, "LunarLanderContinuous-v3": 1.0}
+    tuned = tuned_ersac_tasks()
     for task in TASKS:
+        if task in tuned:  # its tuning study's best trial: tests/test_tuning.py checks it
+            continue
         entry = configs["ersac"][task]
         assert (entry["n_neighbors"], entry["key_dim"], entry["trajectory_length"]) == (2, 10, 2)
         assert entry["eta"] == eta.get(task, 0.5), task
+
+
+def tuned_ersac_tasks() -> set[str]:
+    """The tasks of ersac.yml whose block comes under a "# tuned:" comment."""
+    lines = hyperparams_path("ersac").read_text().splitlines()
+    return {line.rstrip(":") for previous, line in itertools.pairwise(lines) if previous.startswith("# tuned:")}
 
 
 def config_tasks():

@@ -211,16 +211,18 @@ def best_settings(study: Any) -> dict[str, Any]:
 
 
 def _own_settings(algo: str, env: str) -> dict[str, Any]:
-    """The settings the packaged ``<algo>.yml`` gives ``env`` beyond its shared ``default`` block (the task's own
-    ``n_timesteps``, say), which a tuned block keeps."""
+    """The settings the packaged ``<algo>.yml`` gives ``env`` beyond its shared ``default`` block, other than the
+    episodic knobs that tuning searches (the task's own ``n_timesteps``, say): a tuned block keeps them."""
     import yaml
 
     from sb3_ersac.zoo import hyperparams_path
+    from sb3_ersac.zoo.hyperparams_opt import EPISODIC_PARAMETERS
 
     with open(hyperparams_path(algo)) as file:
         config = yaml.safe_load(file)
     shared, block = config.get("default", {}), config.get(env, {})
-    return {name: value for name, value in block.items() if shared.get(name) != value}
+    searched = {*EPISODIC_PARAMETERS, "replay_buffer_kwargs"}
+    return {name: value for name, value in block.items() if shared.get(name) != value and name not in searched}
 
 
 def yaml_block(study: Any) -> str:
