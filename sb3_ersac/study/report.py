@@ -539,8 +539,9 @@ def _seeds_label(seeds: str) -> str:
 
 
 def _write_csv(path: Path, rows: list[dict]) -> Path:
+    """``rows`` as a CSV file; its columns are every key of the rows, in the order they first come."""
     with open(path, "w", newline="") as file:
-        writer = csv.DictWriter(file, fieldnames=list(rows[0]))
+        writer = csv.DictWriter(file, fieldnames=list(dict.fromkeys(key for row in rows for key in row)))
         writer.writeheader()
         writer.writerows(rows)
     return path

@@ -56,6 +56,8 @@ ALGORITHMS = ("ersac", "sac", "td3", "ddpg", "emac", "ertd3", "tqc", "ertqc", "c
 # The algorithms with ERSAC's episodic expansion: they log <algo>/reward_scale and read eta from <algo>.yml.
 EXPANDED = ("ersac", "ertd3", "ertqc", "ercrossq")
 
+# the environment of a training child: one BLAS thread, as it has one torch thread
+ONE_THREAD = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 CODE_ROOT = Path(__file__).resolve().parents[2]  # the folder that holds the sb3_ersac package
 CONTROL = "sac-rscale"
 ETA_PREFIX = "ersac-eta"
@@ -481,7 +483,7 @@ def _train(
     source = spec.source()
     if source is not None and control_scale is None:
         return {"error": f"{source.label} failed or logged no reward scale, so this run cannot be set up"}, None
-    environment = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    environment = {**os.environ, **ONE_THREAD}
     with _scratch_folder() as folder:
         command = train_command(spec, folder, extra_params, control_scale)
         code = _code_version()  # the code as the child imports it, not as it may be by the time the run ends

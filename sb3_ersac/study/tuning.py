@@ -27,7 +27,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from sb3_ersac.study.runner import StudyLock
+from sb3_ersac.study.runner import ONE_THREAD, StudyLock
 from sb3_ersac.zoo import open_storage, tuning_study_name
 
 # Steps per trial: the same 50 000 on every task but the short one, whose whole run is 20 000 steps.
@@ -103,12 +103,11 @@ def _fail_stale_trials(study: Any) -> int:
     return len(stale)
 
 
-def _new_worker_seeds(study: Any, n: int) -> list[int]:
+def _new_worker_seed(study: Any) -> int:
     used = list(study.user_attrs.get(WORKER_SEEDS, []))
-    start = max([FIRST_WORKER_SEED - 1, *used]) + 1
-    seeds = list(range(start, start + n))
-    study.set_user_attr(WORKER_SEEDS, used + seeds)
-    return seeds
+    seed = max([FIRST_WORKER_SEED - 1, *used]) + 1
+    study.set_user_attr(WORKER_SEEDS, [*used, seed])
+    return seed
 
 
 def _open_study(storage: Any, storage_path: str, task: TuningTask) -> Any:
@@ -134,7 +133,9 @@ def _open_study(storage: Any, storage_path: str, task: TuningTask) -> Any:
     return study
 
 
-def tune(tasks: Sequence[TuningTask], tuning_dir: str | Path, workers: int = 2, log_folder: str = "logs/tuning") -> int:
+def tune(
+    tasks: Sequence[TuningTask], tuning_dir: str | Path, workers: int = 2, log_folder: str = "logs/tuning-workers"
+) -> int:
     """Fill each task's study up to its trials with ``workers`` rl-zoo3 processes at a time (one torch thread
     each), in the order given: a process that ends is replaced by one on the first task whose study still needs
     trials beyond those its other workers are running, so no core idles at a task's end. A task whose worker
@@ -147,7 +148,7 @@ def tune(tasks: Sequence[TuningTask], tuning_dir: str | Path, workers: int = 2, 
         storage_path = str((tuning_dir / JOURNAL).resolve())
         storage = open_storage(storage_path)
         studies = {task: _open_study(storage, storage_path, task) for task in tasks}
-        environment = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+        environment = {**os.environ, **ONE_THREAD}
         running: list[tuple[TuningTask, int, subprocess.Popen]] = []
 
         def next_task() -> TuningTask | None:
@@ -159,7 +160,7 @@ def tune(tasks: Sequence[TuningTask], tuning_dir: str | Path, workers: int = 2, 
 
         while True:
             while len(running) < workers and (task := next_task()) is not None:
-                (seed,) = _new_worker_seeds(studies[task], 1)
+                seed = _new_worker_seed(studies[task])
                 logs = Path(log_folder, task.study_name)
                 logs.mkdir(parents=True, exist_ok=True)
                 with open(logs / f"worker-{seed}.log", "w") as output:
@@ -296,10 +297,10 @@ def write_tuning_report(tuning_dir: str | Path, out: str | Path | None = None) -
     """Per study of ``<tuning_dir>/optuna.log``, in ``<out>/<study name>/``: ``trials.csv``, ``trials.md``,
     ``history.png``, ``importance.png`` (from two complete trials on) and, for a study that :func:`tune` ran,
     ``best.yml``; returns the files written."""
-    import csv
-
     import optuna
     from optuna.trial import TrialState
+
+    from sb3_ersac.study.report import _write_csv
 
     journal = Path(tuning_dir) / JOURNAL
     if not journal.exists():
@@ -311,13 +312,9 @@ def write_tuning_report(tuning_dir: str | Path, out: str | Path | None = None) -
         folder = Path(out or tuning_dir, name)
         folder.mkdir(parents=True, exist_ok=True)
         rows = trial_table(study)
-        columns = list(dict.fromkeys(column for row in rows for column in row))
-        with open(folder / "trials.csv", "w", newline="") as file:
-            writer = csv.DictWriter(file, fieldnames=columns)
-            writer.writeheader()
-            writer.writerows(rows)
+        written.append(_write_csv(folder / "trials.csv", rows))
         (folder / "trials.md").write_text(_markdown(rows))
-        written += [folder / "trials.csv", folder / "trials.md"]
+        written.append(folder / "trials.md")
         complete = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
         if not complete:
             continue
