@@ -148,15 +148,11 @@ def resident_memory_of(name: str, args: argparse.Namespace) -> dict[str, float]:
 
 def resident_memory(names: Sequence[str], args: argparse.Namespace, threshold: int) -> dict[str, float]:
     """:func:`resident_memory_of` each agent, each in a fresh process (one at a time), with the same settings."""
-    settings = ["--env", args.env, "--buffer-size", str(args.buffer_size), "--fill", str(args.fill)]
-    settings += ["--batch-size", str(args.batch_size), "--learning-starts", str(args.learning_starts), "--eta", str(args.eta)]
-    settings += ["--base", args.base, "--device", args.device, "--threads", str(args.threads), "--seed", str(args.seed)]
-    settings += ["--mmap-threshold", str(threshold)]
+    settings = json.dumps(vars(args) | {"mmap_threshold": threshold})
     figures = {}
     for name in names:
-        done = subprocess.run(
-            [sys.executable, __file__, *settings, "--resident-of", name], capture_output=True, text=True, check=False
-        )
+        command = [sys.executable, __file__, "--resident-of", name, "--settings", settings]
+        done = subprocess.run(command, capture_output=True, text=True, check=False)
         if done.returncode != 0:
             raise RuntimeError(f"measuring the resident memory of {name} failed:\n{done.stderr[-3000:]}")
         child = json.loads(done.stdout.strip().splitlines()[-1])
@@ -430,7 +426,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--resident-only", action="store_true", help="only the resident memory of each agent (not timed: any load will do)"
     )
-    parser.add_argument("--resident-of", default=None, help=argparse.SUPPRESS)  # the child of resident_memory
+    # the child of resident_memory: which agent, and the parent's whole namespace as JSON
+    parser.add_argument("--resident-of", default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--settings", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     return parser
 
@@ -450,6 +448,8 @@ def benchmark(args: argparse.Namespace, threshold: int) -> dict:
 
 def main() -> None:
     args = build_parser().parse_args()
+    if args.resident_of is not None:
+        args = argparse.Namespace(**{**json.loads(args.settings), "resident_of": args.resident_of})
     th.set_num_threads(args.threads)
     largest = max(args.sizes) if args.retrieval_only else args.fill
     threshold = args.mmap_threshold if args.mmap_threshold is not None else (1 << 20 if largest >= 300_000 else 0)

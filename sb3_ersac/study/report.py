@@ -538,7 +538,7 @@ def _seeds_label(seeds: str) -> str:
     return " ".join(map(str, numbers))
 
 
-def _write_csv(path: Path, rows: list[dict]) -> Path:
+def write_csv(path: Path, rows: list[dict]) -> Path:
     """``rows`` as a CSV file; its columns are every key of the rows, in the order they first come."""
     with open(path, "w", newline="") as file:
         writer = csv.DictWriter(file, fieldnames=list(dict.fromkeys(key for row in rows for key in row)))
@@ -646,7 +646,7 @@ def _write_curves(rows: list[dict], variants: list[str], out_dir: Path) -> list[
         axes.grid(alpha=0.3)
     _legend_above(figure, variants, colours, rows, fontsize=14)
     height = figure.get_size_inches()[1]
-    return [_save(figure, out_dir / "curves.png", top_space=0.55 / height), _write_csv(out_dir / "curves.csv", rows)]
+    return [_save(figure, out_dir / "curves.png", top_space=0.55 / height), write_csv(out_dir / "curves.csv", rows)]
 
 
 def _compress_early_outliers(axes, series: list[tuple[np.ndarray, np.ndarray]]) -> None:
@@ -699,7 +699,7 @@ def _write_qbias(rows: list[dict], variants: list[str], out_dir: Path) -> list[P
         axes.set_xlabel("environment steps", fontsize=8)
     _legend_above(figure, variants, colours, rows)
     height = figure.get_size_inches()[1]
-    return [_save(figure, out_dir / "qbias.png", top_space=0.5 / height), _write_csv(out_dir / "qbias.csv", rows)]
+    return [_save(figure, out_dir / "qbias.png", top_space=0.5 / height), write_csv(out_dir / "qbias.csv", rows)]
 
 
 def _interval_panel(
@@ -753,7 +753,7 @@ def _write_differences(differences: list[dict], out_dir: Path) -> tuple[list[Pat
         "Beside Welch's p, a permutation test's (two-sided, exact over every split of the pooled runs), which does not"
         " assume normal scores. No interval or p-value where a side has fewer than 2 runs.", "", text,
     ]  # fmt: skip
-    return [_write_csv(out_dir / "differences.csv", differences), out_dir / "differences.md"], lines
+    return [write_csv(out_dir / "differences.csv", differences), out_dir / "differences.md"], lines
 
 
 def _write_aggregates(
@@ -765,9 +765,9 @@ def _write_aggregates(
     iqm = stats.iqm_rows(pool, reps, seed)
     improvement = stats.improvement_rows(pool, reps=reps, seed=seed)
     profiles = stats.profile_rows(pool, reps=reps, seed=seed)
-    written = [_write_csv(out_dir / "aggregate.csv", iqm), _write_csv(out_dir / "profiles.csv", profiles)]
+    written = [write_csv(out_dir / "aggregate.csv", iqm), write_csv(out_dir / "profiles.csv", profiles)]
     if improvement:
-        written.append(_write_csv(out_dir / "improvement.csv", improvement))
+        written.append(write_csv(out_dir / "improvement.csv", improvement))
     pool_text = f"{', '.join(pool.envs)}; seeds {_seeds_label(' '.join(map(str, pool.seeds)))}"
     lines = ["### Aggregates over tasks (rliable: stratified bootstrap, 95% percentile CIs)", ""]
     lines += [f"Pool: {pool_text}. Final performance min-max normalised per task over the pool's runs.", ""]
@@ -835,7 +835,7 @@ def _write_eta_ablation(rows: list[dict], out_dir: Path) -> list[Path]:
         seeds = points[0]["seeds"]
         panels[0, column].set_title(f"{env} (seed{'s' if ' ' in seeds else ''} {_seeds_label(seeds)})")
     figure.suptitle("ERSAC: eta ablation, every eta on the same seeds")
-    return [_save(figure, out_dir / "eta_ablation.png"), _write_csv(out_dir / "eta_ablation.csv", rows)]
+    return [_save(figure, out_dir / "eta_ablation.png"), write_csv(out_dir / "eta_ablation.csv", rows)]
 
 
 def recorded_eval_envs(info: dict) -> int:
@@ -935,7 +935,7 @@ def write_report(
         written += stats_written
     written += _write_ablation_files(eta_ablation_rows(runs), out_dir)
     if runs:
-        written.append(_write_csv(out_dir / "runs.csv", run_rows(runs)))
+        written.append(write_csv(out_dir / "runs.csv", run_rows(runs)))
     if main:
         written.append(_write_summary(runs, statistics, written, out_dir, left_out))
     for path in written:
@@ -951,7 +951,7 @@ def _write_main(main: list[StudyRun], variants: list[str], out_dir: Path, reps: 
     (out_dir / "table.md").write_text(format_table(rows, variants))
     (out_dir / "table_curve_mean.md").write_text(format_table(rows, variants, "curve_"))
     written = [out_dir / "table_final.md", out_dir / "table.md", out_dir / "table_curve_mean.md"]
-    written.append(_write_csv(out_dir / "table.csv", rows))
+    written.append(write_csv(out_dir / "table.csv", rows))
     curves = [row for env in _envs(main) for row in curve_rows(main, variants, env, reps, seed)]
     written += _write_curves(curves, variants, out_dir)
     bias = qbias_rows(main, variants)

@@ -300,7 +300,7 @@ def write_tuning_report(tuning_dir: str | Path, out: str | Path | None = None) -
     import optuna
     from optuna.trial import TrialState
 
-    from sb3_ersac.study.report import _write_csv
+    from sb3_ersac.study.report import write_csv
 
     journal = Path(tuning_dir) / JOURNAL
     if not journal.exists():
@@ -312,7 +312,7 @@ def write_tuning_report(tuning_dir: str | Path, out: str | Path | None = None) -
         folder = Path(out or tuning_dir, name)
         folder.mkdir(parents=True, exist_ok=True)
         rows = trial_table(study)
-        written.append(_write_csv(folder / "trials.csv", rows))
+        written.append(write_csv(folder / "trials.csv", rows))
         (folder / "trials.md").write_text(_markdown(rows))
         written.append(folder / "trials.md")
         complete = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
