@@ -104,6 +104,7 @@ def test_every_expected_file_is_written(study):
         "eta_ablation.csv",
         "eta_ablation.png",
         "eta_ablation.md",
+        "eta_ablation_best.md",
         "eta_ablation_curve_mean.md",
         "runs.csv",
         "summary.md",
@@ -251,16 +252,24 @@ def test_eta_ablation_uses_only_the_seeds_the_ablation_has(study):
     assert [(row["env"], float(row["eta"])) for row in rows] == [("Pendulum-v1", 0.1), ("Pendulum-v1", 0.25)]
     for row, variant in zip(rows, ("ersac", "ersac-eta0.25")):
         scores = [best(results["Pendulum-v1", variant, seed]) for seed in (0, 1)]  # not ersac's seed 2
+        finals = [final_of(results["Pendulum-v1", variant, seed]) for seed in (0, 1)]
         curve_means = [results["Pendulum-v1", variant, seed].mean() for seed in (0, 1)]
         assert row["seeds"] == "0 1" and row["n_seeds"] == "2"
         np.testing.assert_allclose([float(row["mean"]), float(row["std"])], [np.mean(scores), np.std(scores, ddof=1)])
         np.testing.assert_allclose(
+            [float(row["final_mean"]), float(row["final_std"])], [np.mean(finals), np.std(finals, ddof=1)]
+        )
+        np.testing.assert_allclose(
             [float(row["curve_mean"]), float(row["curve_std"])], [np.mean(curve_means), np.std(curve_means, ddof=1)]
         )
+    # no SAC runs in this study: no SAC column
     table = (out / "eta_ablation.md").read_text().splitlines()
     assert table[0] == "| Task (seeds) | eta 0.1 | eta 0.25 |"
+    cells = " | ".join(f"{float(row['final_mean']):.1f} ± {float(row['final_std']):.1f}" for row in rows)
+    assert table[2] == f"| Pendulum-v1 (0-1) | {cells} |"
+    best_table = (out / "eta_ablation_best.md").read_text().splitlines()
     assert (
-        table[2]
+        best_table[2]
         == "| Pendulum-v1 (0-1) | " + " | ".join(f"{float(row['mean']):.1f} ± {float(row['std']):.1f}" for row in rows) + " |"
     )
     curve_table = (out / "eta_ablation_curve_mean.md").read_text().splitlines()
@@ -270,6 +279,97 @@ def test_eta_ablation_uses_only_the_seeds_the_ablation_has(study):
         + " | ".join(f"{float(row['curve_mean']):.1f} ± {float(row['curve_std']):.1f}" for row in rows)
         + " |"
     )
+
+
+@pytest.fixture(scope="module")
+def ablation_study(tmp_path_factory):
+    """Pendulum with both ablations and SAC; MountainCar with ERSAC and SAC only (no ablation)."""
+    root = tmp_path_factory.mktemp("ablation")
+    rng = np.random.default_rng(1)
+    results = {}
+    plan = [("ersac", "ersac", 0.5, (0, 1, 2)), ("ersac-eta0", "ersac", 0.0, (0, 1)), ("ersac-eta0.25", "ersac", 0.25, (0, 1))]
+    plan += [("ersac-reward-only", "ersac", 0.5, (0, 1, 2)), ("sac", "sac", None, (0, 1, 2, 3, 4))]
+    for env in ENVS:
+        for variant, algo, eta, seeds in plan:
+            if env != "Pendulum-v1" and variant not in ("ersac", "sac"):
+                continue
+            for seed in seeds:
+                rewards = rng.normal(-300.0 + 40 * seed + (variant == "sac") * 25, 10.0, size=(4, 3))
+                write_run(root, variant, algo, env, seed, rewards, eta=eta)
+                results[env, variant, seed] = rewards
+    out = root / "results"
+    written = report.write_report(root, out, bootstrap_samples=200)
+    return out, written, results
+
+
+def test_eta_ablation_reads_final_performance_against_sacs_line(ablation_study):
+    out, written, results = ablation_study
+    rows = read_csv(out / "eta_ablation.csv")
+    assert [(row["env"], float(row["eta"]), row["seeds"]) for row in rows] == [
+        ("Pendulum-v1", 0.0, "0 1"), ("Pendulum-v1", 0.25, "0 1"), ("Pendulum-v1", 0.5, "0 1"),
+    ]  # fmt: skip
+    sac_finals = np.array([final_of(results["Pendulum-v1", "sac", seed]) for seed in range(5)])
+    (reference,) = read_csv(out / "ablation_sac_reference.csv")  # only the task with an ablation
+    assert (reference["env"], reference["n_seeds"], reference["seeds"]) == ("Pendulum-v1", "5", "0 1 2 3 4")
+    low, high = float(reference["final_ci_low"]), float(reference["final_ci_high"])
+    assert float(reference["final_mean"]) == pytest.approx(sac_finals.mean())
+    assert sac_finals.min() <= low < sac_finals.mean() < high <= sac_finals.max()
+    table = (out / "eta_ablation.md").read_text().splitlines()
+    assert table[0] == "| Task (seeds) | eta 0 | eta 0.25 | eta 0.5 | SAC, mean [95% CI] |"
+    assert table[2].endswith(f" | {sac_finals.mean():.1f} [{low:.1f}, {high:.1f}] (n=5) |")
+    # the best evaluation has no SAC column: the line is drawn for final performance and the curve mean
+    assert "SAC" not in (out / "eta_ablation_best.md").read_text()
+    assert out / "eta_ablation.png" in written
+
+
+def test_component_ablation_puts_each_arm_on_the_shared_seeds_beside_sac(ablation_study):
+    out, written, results = ablation_study
+    rows = read_csv(out / "component_ablation.csv")
+    arms = [("ERSAC", "ersac"), ("past state only (eta 0)", "ersac-eta0"), ("past reward only", "ersac-reward-only")]
+    assert [(row["env"], row["arm"], row["variant"]) for row in rows] == [("Pendulum-v1", *arm) for arm in arms]
+    for row, (_, variant) in zip(rows, arms):
+        finals = [final_of(results["Pendulum-v1", variant, seed]) for seed in (0, 1)]  # eta 0 has seeds 0-1 only
+        assert row["seeds"] == "0 1"
+        np.testing.assert_allclose(
+            [float(row["final_mean"]), float(row["final_std"])], [np.mean(finals), np.std(finals, ddof=1)]
+        )
+    table = (out / "component_ablation.md").read_text().splitlines()
+    assert table[0] == "| Task (seeds) | ERSAC | past state only (eta 0) | past reward only | SAC, mean [95% CI] |"
+    assert out / "component_ablation.png" in written
+
+
+def test_each_ablation_point_is_tested_against_sac(ablation_study):
+    from scipy import stats
+
+    out, _, results = ablation_study
+    rows = read_csv(out / "ablation_differences.csv")
+    labels = ["eta 0", "eta 0.25", "eta 0.5", "past reward only"]  # past state only is the eta 0 point
+    assert [(row["env"], row["x"], row["y"]) for row in rows] == [("Pendulum-v1", label, "sac") for label in labels]
+    sac_finals = [final_of(results["Pendulum-v1", "sac", seed]) for seed in range(5)]
+    reward_only = [final_of(results["Pendulum-v1", "ersac-reward-only", seed]) for seed in (0, 1)]
+    last = rows[-1]
+    assert (last["n_x"], last["n_y"]) == ("2", "5")
+    assert float(last["difference"]) == pytest.approx(np.mean(reward_only) - np.mean(sac_finals))
+    assert float(last["p_value"]) == pytest.approx(stats.ttest_ind(reward_only, sac_finals, equal_var=False).pvalue)
+    summary = (out / "summary.md").read_text()
+    assert "## Component ablation: final performance" in summary
+    assert "## Ablations: each point minus SAC" in summary
+
+
+def test_a_rerun_study_borrows_the_variants_it_lacks_from_its_baseline_study(tmp_path):
+    new, old = tmp_path / "tuned", tmp_path / "study"
+    rewards = {("ersac", "new"): -100.0, ("sac-rscale", "new"): -200.0, ("ersac", "old"): -900.0}
+    rewards |= {("sac", "old"): -300.0, ("sac-rscale", "old"): -800.0}
+    for (variant, study), value in rewards.items():
+        for seed in (0, 1):
+            algo = "ersac" if variant == "ersac" else "sac"
+            write_run(new if study == "new" else old, variant, algo, "Pendulum-v1", seed, np.full((4, 3), value + seed))
+    out = tmp_path / "results"
+    report.write_report(new, out, bootstrap_samples=10, baseline_study=old)
+    finals = {row["variant"]: float(row["final_mean"]) for row in read_csv(out / "table.csv")}
+    # ERSAC and the control are the rerun's; SAC, which the rerun lacks, is the baseline study's
+    assert finals == {"ersac": -99.5, "sac": -299.5, "sac-rscale": -199.5}
+    assert f"The runs of sac are those of the study in `{old}`." in (out / "summary.md").read_text()
 
 
 def test_a_study_without_finished_runs_writes_nothing(tmp_path):

@@ -101,6 +101,11 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="per task, only the seeds every variant of the task has finished (for a study stopped part-way)",
     )
+    report.add_argument(
+        "--baseline-study",
+        default=None,
+        help="another study whose runs of the variants this one lacks join the report (e.g. SAC's beside a rerun of ERSAC)",
+    )
     compare = commands.add_parser("compare", help="one variant's runs in two studies, seed by seed")
     compare.add_argument("--study-dir", required=True, help="the new runs")
     compare.add_argument("--against", required=True, help="the study they are compared with")
@@ -149,7 +154,14 @@ def _report(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     from sb3_ersac.study.report import write_report
 
     seeds = _report_seeds(parser, args.seeds)
-    written = write_report(args.study_dir, args.out, args.variants, only_seeds=seeds, matched_seeds=args.matched_seeds)
+    written = write_report(
+        args.study_dir,
+        args.out,
+        args.variants,
+        only_seeds=seeds,
+        matched_seeds=args.matched_seeds,
+        baseline_study=args.baseline_study,
+    )
     if not written:
         print(f"{args.study_dir} has no finished runs yet: nothing to report.")
     return 0

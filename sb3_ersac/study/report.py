@@ -498,33 +498,146 @@ def eta_ablation_rows(runs: list[StudyRun]) -> list[dict]:
                 by_eta[run.eta].setdefault(run.seed, run)  # one run per seed where two variants share an eta
         for eta, by_seed in sorted(by_eta.items()):
             chosen = [run for _, run in sorted(by_seed.items())]
-            scores = np.array([run.score for run in chosen])
-            curve_means = np.array([run.curve_mean for run in chosen])
-            rows.append(
-                {
-                    "env": env,
-                    "eta": eta,
-                    "n_seeds": len(chosen),
-                    "mean": float(scores.mean()),
-                    "std": float(sample_std(scores)),
-                    "seeds": " ".join(str(run.seed) for run in chosen),
-                    "curve_mean": float(curve_means.mean()),
-                    "curve_std": float(sample_std(curve_means)),
-                }
-            )
+            rows.append({"env": env, "eta": eta, **_arm_statistics(chosen)})
     return rows
 
 
-def format_eta_ablation(rows: list[dict], statistic: str = "") -> str:
-    """Markdown of :func:`eta_ablation_rows`: one row per task (with its seeds), one column per eta.
+def _arm_statistics(runs: list[StudyRun]) -> dict[str, Any]:
+    """Seeds, and mean ± sample std over them of final performance (``final_``), the best evaluation (no prefix)
+    and the mean over the curve (``curve_``), with the run folders: one point of an ablation."""
+    finals = np.array([run.final for run in runs])
+    scores = np.array([run.score for run in runs])
+    curve_means = np.array([run.curve_mean for run in runs])
+    return {
+        "n_seeds": len(runs),
+        "final_mean": float(finals.mean()),
+        "final_std": float(sample_std(finals)),
+        "mean": float(scores.mean()),
+        "std": float(sample_std(scores)),
+        "seeds": " ".join(str(run.seed) for run in runs),
+        "curve_mean": float(curve_means.mean()),
+        "curve_std": float(sample_std(curve_means)),
+        "finals": " ".join(str(value) for value in finals),
+    }
 
-    ``statistic``: ``""`` for the best mean evaluation reward, ``"curve_"`` for the mean over the curve."""
+
+# The component ablation's arms beside full ERSAC: (label, which runs). "Past state only" is the eta 0 run of the
+# eta ablation; "past reward only" the reward-only variant.
+COMPONENT_ARMS: tuple[tuple[str, Callable[[StudyRun], bool]], ...] = (
+    ("ERSAC", lambda run: run.variant == "ersac"),
+    ("past state only (eta 0)", lambda run: run.variant.startswith("ersac-eta") and run.eta == 0.0),
+    ("past reward only", lambda run: run.variant == "ersac-reward-only"),
+)
+
+
+def component_ablation_rows(runs: list[StudyRun]) -> list[dict]:
+    """Per task with ``ersac-reward-only`` runs, one row per arm of :data:`COMPONENT_ARMS` that has runs: its
+    statistics (:func:`_arm_statistics`) on the seeds every present arm of the task has."""
+    rows = []
+    for env in _envs([run for run in runs if run.variant == "ersac-reward-only"]):
+        arms = [(label, [run for run in runs if run.env == env and chooses(run)]) for label, chooses in COMPONENT_ARMS]
+        arms = [(label, arm) for label, arm in arms if arm]
+        seeds = set.intersection(*({run.seed for run in arm} for _, arm in arms))
+        for label, arm in arms:
+            by_seed = {run.seed: run for run in sorted(arm, key=lambda run: run.variant, reverse=True)}
+            chosen = [by_seed[seed] for seed in sorted(seeds)]
+            if chosen:
+                rows.append({"env": env, "arm": label, "variant": chosen[0].variant, **_arm_statistics(chosen)})
+    return rows
+
+
+def sac_reference_rows(runs: list[StudyRun], envs: Sequence[str], reps: int = 2000, seed: int = 0) -> list[dict]:
+    """Per task of ``envs`` with SAC runs: the mean over all of SAC's seeds of its final performance and of its mean
+    over the curve, each with the 95% percentile-bootstrap interval of that mean (``reps`` resamples of the seeds,
+    random state ``seed``): the line an ablation is read against."""
+    rows = []
+    for env in envs:
+        sac = [run for run in runs if run.env == env and run.variant == "sac"]
+        if not sac:
+            continue
+        row: dict[str, Any] = {"env": env, "variant": "sac", "n_seeds": len(sac)}
+        row["seeds"] = " ".join(str(run.seed) for run in sac)
+        for prefix, values in (("final_", [run.final for run in sac]), ("curve_", [run.curve_mean for run in sac])):
+            low, high = bootstrap_band(np.array(values)[:, None], reps, seed)
+            row[prefix + "mean"] = float(np.mean(values))
+            row[prefix + "ci_low"], row[prefix + "ci_high"] = float(low[0]), float(high[0])
+        row["finals"] = " ".join(str(run.final) for run in sac)
+        rows.append(row)
+    return rows
+
+
+def ablation_difference_rows(eta_rows: list[dict], component_rows: list[dict], sac_rows: list[dict]) -> list[dict]:
+    """Each ablation point minus SAC on its task, final performance (:func:`~sb3_ersac.study.stats.difference_row`:
+    Welch's t-test and a permutation test; the point's seeds against all of SAC's)."""
+    from sb3_ersac.study import stats
+
+    sac = {row["env"]: np.array(row["finals"].split(), dtype=float) for row in sac_rows}
+    points = [(row["env"], f"eta {row['eta']:g}", row) for row in eta_rows]
+    with_eta_zero = {row["env"] for row in eta_rows if row["eta"] == 0.0}
+    # full ERSAC is an eta point, and so is "past state only" where the eta ablation has eta 0
+    points += [
+        (row["env"], row["arm"], row)
+        for row in component_rows
+        if row["arm"] == "past reward only" or (row["arm"] != "ERSAC" and row["env"] not in with_eta_zero)
+    ]
+    return [
+        stats.difference_row(env, label, "sac", np.array(row["finals"].split(), dtype=float), sac[env])
+        for env, label, row in sorted(points, key=lambda point: point[0])
+        if env in sac
+    ]
+
+
+def format_eta_ablation(rows: list[dict], statistic: str = "final_", sac_rows: Sequence[dict] = ()) -> str:
+    """Markdown of :func:`eta_ablation_rows`: one row per task (with its seeds), one column per eta, and SAC's mean
+    with its 95% bootstrap interval where ``sac_rows`` (:func:`sac_reference_rows`) has the task.
+
+    ``statistic``: ``"final_"`` for the final performance (the headline), ``""`` for the best mean evaluation
+    reward, ``"curve_"`` for the mean over the curve (SAC's column for the first and the last)."""
     seeds = {row["env"]: row["seeds"] for row in rows}
+    cells: dict[tuple[str, object], dict] = {(row["env"], row["eta"]): row for row in rows}
+    columns: list[object] = sorted({row["eta"] for row in rows})
+    sac = {row["env"]: row for row in sac_rows if row["env"] in seeds} if statistic else {}
+    cells |= {(env, "sac"): row for env, row in sac.items()}
+    if sac:
+        columns.append("sac")
+
+    def text(row: dict) -> str:
+        if row.get("variant") == "sac":  # the reference
+            low, high = row[statistic + "ci_low"], row[statistic + "ci_high"]
+            return f"{row[statistic + 'mean']:.1f} [{low:.1f}, {high:.1f}] (n={row['n_seeds']})"
+        return f"{row[statistic + 'mean']:.1f}{_spread(row[statistic + 'std'], row['n_seeds'])}"
+
     return _task_grid(
-        {(row["env"], row["eta"]): row for row in rows},
-        sorted({row["eta"] for row in rows}),
-        lambda row: f"{row[statistic + 'mean']:.1f}{_spread(row[statistic + 'std'], row['n_seeds'])}",
-        heading=lambda eta: f"eta {eta:g}",
+        cells,
+        columns,
+        text,
+        heading=lambda eta: "SAC, mean [95% CI]" if eta == "sac" else f"eta {eta:g}",
+        label=lambda env: f"{env} ({_seeds_label(seeds[env])})",
+        first="Task (seeds)",
+    )
+
+
+def format_component_ablation(rows: list[dict], sac_rows: Sequence[dict] = ()) -> str:
+    """Markdown of :func:`component_ablation_rows`: one row per task (with its seeds), one column per arm, final
+    performance mean ± sample std, and SAC's mean with its 95% bootstrap interval."""
+    seeds = {row["env"]: row["seeds"] for row in rows}
+    cells: dict[tuple[str, object], dict] = {(row["env"], row["arm"]): row for row in rows}
+    columns: list[object] = [label for label, _ in COMPONENT_ARMS if any(row["arm"] == label for row in rows)]
+    sac = {row["env"]: row for row in sac_rows if row["env"] in seeds}
+    cells |= {(env, "sac"): row for env, row in sac.items()}
+    if sac:
+        columns.append("sac")
+
+    def text(row: dict) -> str:
+        if row["variant"] == "sac":  # the reference
+            return f"{row['final_mean']:.1f} [{row['final_ci_low']:.1f}, {row['final_ci_high']:.1f}] (n={row['n_seeds']})"
+        return f"{row['final_mean']:.1f}{_spread(row['final_std'], row['n_seeds'])}"
+
+    return _task_grid(
+        cells,
+        columns,
+        text,
+        heading=lambda arm: "SAC, mean [95% CI]" if arm == "sac" else str(arm),
         label=lambda env: f"{env} ({_seeds_label(seeds[env])})",
         first="Task (seeds)",
     )
@@ -735,10 +848,8 @@ def _write_statistics(finals: dict, variants: list[str], out_dir: Path, reps: in
     return [*written, out_dir / "statistics.md"], "\n".join(lines)
 
 
-def _write_differences(differences: list[dict], out_dir: Path) -> tuple[list[Path], list[str]]:
-    """``differences.csv`` and ``differences.md``: per task, ERSAC minus SAC and minus the control."""
-    if not differences:
-        return [], []
+def format_differences(differences: list[dict]) -> str:
+    """Markdown of :func:`~sb3_ersac.study.stats.difference_row` rows: one line per task and pair."""
     table = ["| Task | difference | runs | mean difference | 95% CI | p (Welch) | p (permutation) |"]
     table.append("|---|---|---|---|---|---|---|")
     for row in differences:
@@ -746,7 +857,14 @@ def _write_differences(differences: list[dict], out_dir: Path) -> tuple[list[Pat
         p_values = ["–" if np.isnan(row[key]) else f"{row[key]:.3f}" for key in ("p_value", "p_permutation")]
         pair, runs = f"{row['x']} - {row['y']}", f"{row['n_x']} vs {row['n_y']}"
         table.append(f"| {row['env']} | {pair} | {runs} | {row['difference']:+.1f} | {interval} | {' | '.join(p_values)} |")
-    text = "\n".join(table) + "\n"
+    return "\n".join(table) + "\n"
+
+
+def _write_differences(differences: list[dict], out_dir: Path) -> tuple[list[Path], list[str]]:
+    """``differences.csv`` and ``differences.md``: per task, ERSAC minus SAC and minus the control."""
+    if not differences:
+        return [], []
+    text = format_differences(differences)
     (out_dir / "differences.md").write_text(text)
     lines = ["### Per task: differences of final performance (Welch's t-test, two-sided; CI of the difference)", ""]
     lines += [
@@ -813,21 +931,34 @@ def _write_aggregates(
     return written, lines
 
 
-def _write_eta_ablation(rows: list[dict], out_dir: Path) -> list[Path]:
-    """``eta_ablation.png``: per task (columns), the best score (top) and the curve mean (bottom) against eta."""
+def _sac_line(axes, reference: dict | None, prefix: str) -> None:
+    """SAC's mean as a line across the panel and its 95% interval as a band, where the task has SAC runs."""
+    if reference is None:
+        return
+    colour = VARIANT_COLOURS["sac"]
+    axes.axhspan(reference[prefix + "ci_low"], reference[prefix + "ci_high"], color=colour, alpha=0.2, linewidth=0)
+    axes.axhline(reference[prefix + "mean"], color=colour, linestyle="--", label=f"SAC, 95% CI (n={reference['n_seeds']})")
+    axes.legend(fontsize=8, loc="best")
+
+
+def _write_eta_ablation(rows: list[dict], sac_rows: list[dict], out_dir: Path) -> list[Path]:
+    """``eta_ablation.png``: per task (columns), final performance (top) and the mean over the curve (bottom)
+    against eta, with SAC's line and its 95% interval."""
     envs = list(dict.fromkeys(row["env"] for row in rows))
+    sac = {row["env"]: row for row in sac_rows}
     figure, panels = _pyplot().subplots(2, len(envs), figsize=(4.5 * len(envs), 7.2), squeeze=False)
     for column, env in enumerate(envs):
         points = [row for row in rows if row["env"] == env]
         # evenly spaced: on a linear axis the ticks of eta 0 and 0.05 overlap, and a log axis has no 0
         positions = range(len(points))
         for axes, statistic, name in (
-            (panels[0, column], "", "best mean eval reward"),
+            (panels[0, column], "final_", "final performance"),
             (panels[1, column], "curve_", "mean over the curve"),
         ):
             means = [row[statistic + "mean"] for row in points]
             spreads = [row[statistic + "std"] for row in points]
-            axes.errorbar(positions, means, yerr=spreads, marker="o", capsize=4)
+            axes.errorbar(positions, means, yerr=spreads, marker="o", capsize=4, color=VARIANT_COLOURS["ersac"])
+            _sac_line(axes, sac.get(env), statistic)
             axes.set_xticks(positions, [f"{row['eta']:g}" for row in points])
             axes.set_xlabel("eta (not to scale)")
             axes.set_ylabel(f"{name} (± std)")
@@ -836,6 +967,30 @@ def _write_eta_ablation(rows: list[dict], out_dir: Path) -> list[Path]:
         panels[0, column].set_title(f"{env} (seed{'s' if ' ' in seeds else ''} {_seeds_label(seeds)})")
     figure.suptitle("ERSAC: eta ablation, every eta on the same seeds")
     return [_save(figure, out_dir / "eta_ablation.png"), write_csv(out_dir / "eta_ablation.csv", rows)]
+
+
+def _write_component_ablation(rows: list[dict], sac_rows: list[dict], out_dir: Path) -> list[Path]:
+    """``component_ablation.png``: per task, final performance of each arm (mean ± std over the shared seeds),
+    with SAC's line and its 95% interval."""
+    envs = list(dict.fromkeys(row["env"] for row in rows))
+    sac = {row["env"]: row for row in sac_rows}
+    figure, panels = _panels(len(envs), 3, 4.8, 3.8)
+    for axes, env in zip(panels, envs):
+        points = [row for row in rows if row["env"] == env]
+        positions = range(len(points))
+        axes.errorbar(
+            positions, [row["final_mean"] for row in points], yerr=[row["final_std"] for row in points],
+            marker="o", linestyle="none", capsize=4, color=VARIANT_COLOURS["ersac"],
+        )  # fmt: skip
+        _sac_line(axes, sac.get(env), "final_")
+        axes.set_xticks(positions, [row["arm"].replace(" (", "\n(") for row in points], fontsize=8)
+        axes.set_xlim(-0.5, len(points) - 0.5)
+        axes.set_ylabel("final performance (± std)")
+        axes.grid(alpha=0.3, axis="y")
+        seeds = points[0]["seeds"]
+        axes.set_title(f"{env} (seed{'s' if ' ' in seeds else ''} {_seeds_label(seeds)})", fontsize=10)
+    figure.suptitle("ERSAC: component ablation, every arm on the same seeds")
+    return [_save(figure, out_dir / "component_ablation.png"), write_csv(out_dir / "component_ablation.csv", rows)]
 
 
 def recorded_eval_envs(info: dict) -> int:
@@ -854,13 +1009,31 @@ def run_rows(runs: list[StudyRun]) -> list[dict]:
     return rows
 
 
+def with_baseline_runs(runs: list[StudyRun], baseline: list[StudyRun]) -> tuple[list[StudyRun], list[str]]:
+    """``runs`` and the runs of ``baseline`` whose variant ``runs`` has none of (a variant comes whole from one
+    study, never seed by seed from both); returns them sorted as :func:`load_study` does, and the borrowed variants."""
+    present = {run.variant for run in runs}
+    borrowed = [run for run in baseline if run.variant not in present]
+    joined = sorted([*runs, *borrowed], key=lambda run: (run.env, run.variant, run.seed))
+    return joined, sorted({run.variant for run in borrowed})
+
+
 def _write_summary(
-    runs: list[StudyRun], statistics: str, written: list[Path], out_dir: Path, left_out: Sequence[StudyRun] = ()
+    runs: list[StudyRun],
+    statistics: str,
+    written: list[Path],
+    out_dir: Path,
+    left_out: Sequence[StudyRun] = (),
+    baselines: tuple[str | os.PathLike, list[str]] | None = None,
 ) -> Path:
-    """``summary.md``: the tables, the aggregates and the figures in one page, with what the runs cost."""
+    """``summary.md``: the tables, the aggregates and the figures in one page, with what the runs cost.
+    ``baselines``: the other study and the variants whose runs came from it."""
     lines = ["# Study summary", ""]
     lines += [f"{len(runs)} finished runs; {sum(run.info.get('wall_s') or 0 for run in runs) / 3600:.1f} h of run wall time"]
     lines += ["(summed over runs, which ran in parallel). Written by `python -m sb3_ersac.study report`.", ""]
+    if baselines is not None:
+        folder, variants = baselines
+        lines += [f"The runs of {', '.join(variants) or 'no variant'} are those of the study in `{folder}`.", ""]
     if left_out:
         named = ", ".join(f"{run.variant} {run.env} seed {run.seed}" for run in left_out)
         lines += [f"Left out of the tables and figures, as not every variant of their task has their seed: {named}.", ""]
@@ -881,11 +1054,20 @@ def _write_summary(
         lines += ["## Q-value bias at the last measurement, in the task's units (labelled: mostly the reward factor)", ""]
         lines += ["`Q / factor - G_task`: mean ± sample std over seeds.", ""]
         lines += [(out_dir / "qbias_final_task.md").read_text(), ""]
+    sac_line = "SAC: the mean over all its seeds, with the 95% bootstrap interval of that mean"
     if out_dir / "eta_ablation.md" in written:
-        lines += ["## Eta ablation: best mean evaluation reward (mean ± sample std over the seeds every eta has)", ""]
-        lines += [(out_dir / "eta_ablation.md").read_text(), ""]
+        lines += ["## Eta ablation: final performance (mean ± sample std over the seeds every eta has)", ""]
+        lines += [f"{sac_line}.", "", (out_dir / "eta_ablation.md").read_text(), ""]
         lines += ["## Eta ablation: mean evaluation reward over the whole curve (same seeds)", ""]
         lines += [(out_dir / "eta_ablation_curve_mean.md").read_text(), ""]
+        lines += ["## Eta ablation: best mean evaluation reward (same seeds)", ""]
+        lines += [(out_dir / "eta_ablation_best.md").read_text(), ""]
+    if out_dir / "component_ablation.md" in written:
+        lines += ["## Component ablation: final performance (mean ± sample std over the seeds every arm has)", ""]
+        lines += [f"{sac_line}.", "", (out_dir / "component_ablation.md").read_text(), ""]
+    if out_dir / "ablation_differences.md" in written:
+        lines += ["## Ablations: each point minus SAC, final performance (the point's seeds against all of SAC's)", ""]
+        lines += [(out_dir / "ablation_differences.md").read_text(), ""]
     lines += ["## Figures", ""]
     lines += [f"![{path.stem}]({path.name})" for path in written if path.suffix == ".png"]
     path = out_dir / "summary.md"
@@ -901,14 +1083,21 @@ def write_report(
     seed: int = 0,
     only_seeds: Sequence[int] | None = None,
     matched_seeds: bool = False,
+    baseline_study: str | os.PathLike | None = None,
 ) -> list[Path]:
     """Write the report of ``study_dir`` into ``out_dir`` and return the paths written (a file whose data is absent
     is not written). ``main_variants``: Table 1's columns in order, default :data:`MAIN_VARIANTS` present.
     ``bootstrap_samples`` and ``seed``: rliable's bootstrap replications and their random state.
     ``only_seeds``: report these seeds' runs only, e.g. the seeds every variant has finished while a study runs.
     ``matched_seeds``: per task, Table 1, the curves, the Q bias and the aggregates use only the seeds every variant
-    of the task has (:func:`matched_seed_runs`); the runs left out are named in ``summary.md`` and stay in ``runs.csv``."""
+    of the task has (:func:`matched_seed_runs`); the runs left out are named in ``summary.md`` and stay in ``runs.csv``.
+    ``baseline_study``: another study whose runs of the variants ``study_dir`` lacks join the report (a rerun of
+    some variants, e.g. ERSAC on tuned settings, beside the runs of the others it keeps)."""
     runs = load_study(study_dir)
+    borrowed: list[str] = []
+    if baseline_study is not None:
+        runs, borrowed = with_baseline_runs(runs, load_study(baseline_study))
+        print(f"from {baseline_study}: the runs of {', '.join(borrowed) or 'no variant'}")
     if only_seeds is not None:
         wanted = set(only_seeds)
         runs = [run for run in runs if run.seed in wanted]
@@ -933,11 +1122,12 @@ def write_report(
         finals = {(run.env, run.variant, run.seed): run.final for run in main}
         stats_written, statistics = _write_statistics(finals, variants, out_dir, bootstrap_samples, seed)
         written += stats_written
-    written += _write_ablation_files(eta_ablation_rows(runs), out_dir)
+    written += _write_ablation_files(runs, out_dir, bootstrap_samples, seed)
     if runs:
         written.append(write_csv(out_dir / "runs.csv", run_rows(runs)))
     if main:
-        written.append(_write_summary(runs, statistics, written, out_dir, left_out))
+        baselines = (baseline_study, borrowed) if baseline_study is not None else None
+        written.append(_write_summary(runs, statistics, written, out_dir, left_out, baselines))
     for path in written:
         print(f"wrote {path}")
     return written
@@ -963,14 +1153,31 @@ def _write_main(main: list[StudyRun], variants: list[str], out_dir: Path, reps: 
     return written
 
 
-def _write_ablation_files(ablation: list[dict], out_dir: Path) -> list[Path]:
-    """The eta ablation's figure, CSV and both tables; nothing without ablation runs."""
-    if not ablation:
+def _write_ablation_files(runs: list[StudyRun], out_dir: Path, reps: int = 2000, seed: int = 0) -> list[Path]:
+    """The eta ablation's and the component ablation's figures, CSVs and tables, each point's difference from SAC,
+    and SAC's reference line (``reps`` and ``seed``: its bootstrap); nothing without ablation runs."""
+    eta_rows, component_rows = eta_ablation_rows(runs), component_ablation_rows(runs)
+    if not (eta_rows or component_rows):
         return []
-    written = _write_eta_ablation(ablation, out_dir)
-    (out_dir / "eta_ablation.md").write_text(format_eta_ablation(ablation))
-    (out_dir / "eta_ablation_curve_mean.md").write_text(format_eta_ablation(ablation, "curve_"))
-    return [*written, out_dir / "eta_ablation.md", out_dir / "eta_ablation_curve_mean.md"]
+    envs = sorted({row["env"] for row in eta_rows + component_rows})
+    sac_rows = sac_reference_rows(runs, envs, reps, seed)
+    written = []
+    if eta_rows:
+        written += _write_eta_ablation(eta_rows, sac_rows, out_dir)
+        for name, statistic in (("eta_ablation", "final_"), ("eta_ablation_best", ""), ("eta_ablation_curve_mean", "curve_")):
+            (out_dir / f"{name}.md").write_text(format_eta_ablation(eta_rows, statistic, sac_rows))
+            written.append(out_dir / f"{name}.md")
+    if component_rows:
+        written += _write_component_ablation(component_rows, sac_rows, out_dir)
+        (out_dir / "component_ablation.md").write_text(format_component_ablation(component_rows, sac_rows))
+        written.append(out_dir / "component_ablation.md")
+    if sac_rows:
+        written.append(write_csv(out_dir / "ablation_sac_reference.csv", sac_rows))
+    differences = ablation_difference_rows(eta_rows, component_rows, sac_rows)
+    if differences:
+        (out_dir / "ablation_differences.md").write_text(format_differences(differences))
+        written += [write_csv(out_dir / "ablation_differences.csv", differences), out_dir / "ablation_differences.md"]
+    return written
 
 
 def comparison_rows(new: list[StudyRun], old: list[StudyRun], variant: str) -> list[dict[str, Any]]:
