@@ -229,3 +229,68 @@ def test_act_time_weights_of_a_state_do_not_depend_on_the_batch():
     for b in range(4):
         alone = buffer.expand_observations(states[b : b + 1])
         np.testing.assert_allclose(alone[0], together[b], rtol=1e-6, atol=1e-7)
+
+
+
+def assert_consistent(tree):
+    """Every node reached from the root is whole: a leaf holds exactly the slots that name it, at their positions,
+    in the exact box of their keys; an inner node counts its children's slots and holds their boxes."""
+    stored = set(np.flatnonzero(tree.node_of >= 0).tolist())
+    seen, stack = [], [0]
+    while stack:
+        node = stack.pop()
+        assert node < tree.n_nodes
+        n = tree.count[node]
+        left, right = tree.child[node]
+        if left < 0:
+            members = tree.members[node, :n].tolist()
+            assert all(tree.node_of[m] == node and tree.position[m] == i for i, m in enumerate(members))
+            seen += members
+            if n:
+                np.testing.assert_array_equal(tree.lo[node], tree.keys[members].min(0))
+                np.testing.assert_array_equal(tree.hi[node], tree.keys[members].max(0))
+            continue
+        assert tree.parent[left] == node and tree.parent[right] == node
+        assert n == tree.count[left] + tree.count[right]
+        for side in (left, right):
+            if tree.count[side]:
+                assert (tree.lo[node] <= tree.lo[side]).all() and (tree.hi[node] >= tree.hi[side]).all()
+        stack += [left, right]
+    assert sorted(seen) == sorted(stored)
+
+
+def test_no_kernel_reads_a_node_before_writing_it(monkeypatch):
+    """The node arrays' spare room is left uninitialised, so that it takes no resident memory until a split or a
+    rebuild uses it. Here the room is filled with values a node never has when written (a count of 3, members of
+    slot 0, far boxes); through inserts, splits, removals, rebuilds and the lists' upkeep every tree stays whole
+    and the lists exact."""
+    allocate = KeyTree._allocate
+
+    def poisoned(self, n, key_dim):
+        allocate(self, n, key_dim)
+        far = np.float32(1e30)
+        self.lo[1:], self.hi[1:], self.reach[1:] = far, far, far
+        self.child[1:], self.parent[1:], self.count[1:], self.members[1:] = -1, 0, 3, 0
+
+    monkeypatch.setattr(KeyTree, "_allocate", poisoned)
+    monkeypatch.setattr(knn, "_REBUILD_FLOOR", 0)
+    rng = np.random.default_rng(4)
+    tree = tree_over(walk(rng, 600, 3, 100.0, 0.05), range(600))
+    assert_consistent(tree)
+    for slot in range(0, 600, 2):
+        tree.remove(slot)
+    assert_consistent(tree)
+    tree.rebuild(np.arange(1, 600, 2))
+    assert_consistent(tree)
+    memory = EpisodicMemory(150, 2, 4, 2, 3, seed=1, n_neighbors=2, cached_keys=("state", "state_action"))
+    with memory.deferred_cache_updates():
+        fill_random(memory, 200, rng)
+    fill_random(memory, 400, rng)  # the ring wraps: overwrites through the bulk-built trees
+    slots = np.arange(memory.n_slots)
+    episode, step = memory.slot_meta(slots)
+    for key in ("state", "state_action"):
+        assert_consistent(memory.trees[key])
+        keys, found = memory.keys(key), memory.slot_neighbors(slots, key)
+        for s in slots:
+            eligible = ~((episode == episode[s]) & (step >= step[s]))
+            assert found.index[s][found.valid[s]].tolist() == float64_knn(keys, keys[s], 2, eligible)

@@ -470,20 +470,23 @@ class KeyTree:
         self.nodes_at_build = 1
 
     def _allocate(self, n: int, key_dim: int) -> None:
-        self.lo = np.full((n, key_dim), np.inf, np.float32)
-        self.hi = np.full((n, key_dim), -np.inf, np.float32)
-        self.child = np.full((n, 2), -1, np.int32)
-        self.parent = np.full(n, -1, np.int32)
-        self.count = np.zeros(n, np.int32)
-        self.members = np.full((n, LEAF_SIZE), -1, np.int32)
+        """Room for ``n`` nodes, left uninitialised: every kernel writes a node whole when it creates it, and reads
+        only created nodes, so the pages of the room not yet used are never touched and take no resident memory
+        (the spare room a rebuild or a split keeps costs address space only). Node 0 is an empty root."""
+        self.lo = np.empty((n, key_dim), np.float32)
+        self.hi = np.empty((n, key_dim), np.float32)
+        self.child = np.empty((n, 2), np.int32)
+        self.parent = np.empty(n, np.int32)
+        self.count = np.empty(n, np.int32)
+        self.members = np.empty((n, LEAF_SIZE), np.int32)  # the first count[node] of a leaf's row
         # per node, what the balls of its slots reach: a box that holds them (low, then high corner) and the
         # largest ball (at [node, 2, 0])
         self.reach = np.empty((n, 3, key_dim), np.float32)
-        self.reach[:, 0] = np.inf
-        self.reach[:, 1:] = -np.inf
+        self.lo[0], self.hi[0], self.child[0], self.parent[0], self.count[0] = np.inf, -np.inf, -1, -1, 0
+        self.reach[0, 0], self.reach[0, 1:] = np.inf, -np.inf
 
     def _reserve(self, extra: int) -> None:
-        """Room for ``extra`` more nodes (each insert may add two)."""
+        """Room for ``extra`` more nodes (each insert may add two); the nodes in use move, the room stays untouched."""
         if self.n_nodes + extra <= self.count.shape[0]:
             return
         old = self._nodes()
