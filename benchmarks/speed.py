@@ -163,17 +163,20 @@ def resident_memory(names: Sequence[str], args: argparse.Namespace, threshold: i
 
 
 def memory_mb(memory: EpisodicMemory) -> float:
-    """MiB of the arrays the memory holds itself: keys, episodes, lists and trees, not the replay buffer's arrays
-    it reads (the arrays' sizes, whether or not their pages are touched yet)."""
+    """MiB of the arrays the memory holds itself: keys, episodes, lists and the trees' nodes in use, not the replay
+    buffer's arrays it reads. A tree's spare room for later nodes is left out: its pages are not touched until a
+    node is created there, so it holds no resident memory (:meth:`~sb3_ersac.common.knn.KeyTree._allocate`)."""
     arrays = [memory.episodes.episode, memory.episodes.step, memory.episodes.episode_return, *memory.key_tables.values()]
     for lists in memory.lists.values():
         arrays += [lists.index, lists.bound, lists.bound_slot]
     for tree in memory.trees.values():
-        arrays += [tree.node_of, tree.position, tree.ball, tree.lo, tree.hi, tree.child, tree.parent, tree.count]
-        arrays += [tree.members, tree.reach]
+        arrays += [tree.node_of, tree.position, tree.ball]
+        arrays += [nodes[: tree.n_nodes] for nodes in (tree.lo, tree.hi, tree.child, tree.parent, tree.count)]
+        arrays += [tree.members[: tree.n_nodes], tree.reach[: tree.n_nodes]]
     if not memory.transitions.bound:
         arrays += [memory.transitions.observations, memory.transitions.actions, memory.transitions.rewards]
-    unique = {id(array): array for array in arrays}  # a tree's balls are its lists' bounds
+    # a tree's balls are its lists' bounds: count each buffer once
+    unique = {array.__array_interface__["data"][0]: array for array in arrays}
     return sum(array.nbytes for array in unique.values()) / 2**20
 
 
