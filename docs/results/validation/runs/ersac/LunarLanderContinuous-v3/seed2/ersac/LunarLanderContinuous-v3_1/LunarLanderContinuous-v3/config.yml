@@ -1,0 +1,38 @@
+!!python/object/apply:collections.OrderedDict
+- - - batch_size
+    - 256
+  - - buffer_size
+    - 100000
+  - - callback
+    - - sb3_ersac.common.callbacks.CSVLogCallback:
+          folder: /tmp/sb3-ersac-study-0/2419-4az8r3if
+      - sb3_ersac.common.callbacks.QBiasCallback:
+          eval_freq: 10000
+  - - ent_coef
+    - auto_0.1
+  - - eta
+    - 1.0
+  - - gamma
+    - 0.99
+  - - gradient_steps
+    - 1
+  - - key_dim
+    - 10
+  - - learning_rate
+    - 0.001
+  - - learning_starts
+    - 1000
+  - - n_neighbors
+    - 2
+  - - n_timesteps
+    - 100000.0
+  - - policy
+    - MlpPolicy
+  - - policy_kwargs
+    - dict(net_arch=[256, 256], activation_fn=nn.ReLU)
+  - - tau
+    - 0.005
+  - - train_freq
+    - 1
+  - - trajectory_length
+    - 2
