@@ -593,13 +593,33 @@ def format_eta_ablation(rows: list[dict], statistic: str = "final_", sac_rows: S
 
     ``statistic``: ``"final_"`` for the final performance (the headline), ``""`` for the best mean evaluation
     reward, ``"curve_"`` for the mean over the curve (SAC's column for the first and the last)."""
+    etas: list[object] = sorted({row["eta"] for row in rows})
+    return _ablation_table(rows, "eta", etas, lambda eta: f"eta {eta:g}", statistic, sac_rows if statistic else ())
+
+
+def format_component_ablation(rows: list[dict], sac_rows: Sequence[dict] = ()) -> str:
+    """Markdown of :func:`component_ablation_rows`: one row per task (with its seeds), one column per arm, final
+    performance mean ± sample std, and SAC's mean with its 95% bootstrap interval."""
+    arms: list[object] = [label for label, _ in COMPONENT_ARMS if any(row["arm"] == label for row in rows)]
+    return _ablation_table(rows, "arm", arms, str, "final_", sac_rows)
+
+
+def _ablation_table(
+    rows: list[dict],
+    point: str,
+    columns: list[object],
+    heading: Callable[[object], str],
+    statistic: str,
+    sac_rows: Sequence[dict],
+) -> str:
+    """An ablation's grid: one row per task (with its seeds), one column per value of ``point`` in ``columns``
+    (mean ± sample std of ``statistic``), then SAC's mean with its 95% bootstrap interval where ``sac_rows`` has
+    the task."""
     seeds = {row["env"]: row["seeds"] for row in rows}
-    cells: dict[tuple[str, object], dict] = {(row["env"], row["eta"]): row for row in rows}
-    columns: list[object] = sorted({row["eta"] for row in rows})
-    sac = {row["env"]: row for row in sac_rows if row["env"] in seeds} if statistic else {}
+    cells: dict[tuple[str, object], dict] = {(row["env"], row[point]): row for row in rows}
+    sac = {row["env"]: row for row in sac_rows if row["env"] in seeds}
     cells |= {(env, "sac"): row for env, row in sac.items()}
-    if sac:
-        columns.append("sac")
+    columns = [*columns, "sac"] if sac else columns
 
     def text(row: dict) -> str:
         if row.get("variant") == "sac":  # the reference
@@ -611,36 +631,15 @@ def format_eta_ablation(rows: list[dict], statistic: str = "final_", sac_rows: S
         cells,
         columns,
         text,
-        heading=lambda eta: "SAC, mean [95% CI]" if eta == "sac" else f"eta {eta:g}",
+        heading=lambda column: "SAC, mean [95% CI]" if column == "sac" else heading(column),
         label=lambda env: f"{env} ({_seeds_label(seeds[env])})",
         first="Task (seeds)",
     )
 
 
-def format_component_ablation(rows: list[dict], sac_rows: Sequence[dict] = ()) -> str:
-    """Markdown of :func:`component_ablation_rows`: one row per task (with its seeds), one column per arm, final
-    performance mean ± sample std, and SAC's mean with its 95% bootstrap interval."""
-    seeds = {row["env"]: row["seeds"] for row in rows}
-    cells: dict[tuple[str, object], dict] = {(row["env"], row["arm"]): row for row in rows}
-    columns: list[object] = [label for label, _ in COMPONENT_ARMS if any(row["arm"] == label for row in rows)]
-    sac = {row["env"]: row for row in sac_rows if row["env"] in seeds}
-    cells |= {(env, "sac"): row for env, row in sac.items()}
-    if sac:
-        columns.append("sac")
-
-    def text(row: dict) -> str:
-        if row["variant"] == "sac":  # the reference
-            return f"{row['final_mean']:.1f} [{row['final_ci_low']:.1f}, {row['final_ci_high']:.1f}] (n={row['n_seeds']})"
-        return f"{row['final_mean']:.1f}{_spread(row['final_std'], row['n_seeds'])}"
-
-    return _task_grid(
-        cells,
-        columns,
-        text,
-        heading=lambda arm: "SAC, mean [95% CI]" if arm == "sac" else str(arm),
-        label=lambda env: f"{env} ({_seeds_label(seeds[env])})",
-        first="Task (seeds)",
-    )
+def _seeds_title(env: str, seeds: str) -> str:
+    """A panel's title: the task and its seeds ('0 1 2' -> 'seeds 0-2')."""
+    return f"{env} (seed{'s' if ' ' in seeds else ''} {_seeds_label(seeds)})"
 
 
 def _seeds_label(seeds: str) -> str:
@@ -963,8 +962,7 @@ def _write_eta_ablation(rows: list[dict], sac_rows: list[dict], out_dir: Path) -
             axes.set_xlabel("eta (not to scale)")
             axes.set_ylabel(f"{name} (± std)")
             axes.grid(alpha=0.3)
-        seeds = points[0]["seeds"]
-        panels[0, column].set_title(f"{env} (seed{'s' if ' ' in seeds else ''} {_seeds_label(seeds)})")
+        panels[0, column].set_title(_seeds_title(env, points[0]["seeds"]))
     figure.suptitle("ERSAC: eta ablation, every eta on the same seeds")
     return [_save(figure, out_dir / "eta_ablation.png"), write_csv(out_dir / "eta_ablation.csv", rows)]
 
@@ -987,8 +985,7 @@ def _write_component_ablation(rows: list[dict], sac_rows: list[dict], out_dir: P
         axes.set_xlim(-0.5, len(points) - 0.5)
         axes.set_ylabel("final performance (± std)")
         axes.grid(alpha=0.3, axis="y")
-        seeds = points[0]["seeds"]
-        axes.set_title(f"{env} (seed{'s' if ' ' in seeds else ''} {_seeds_label(seeds)})", fontsize=10)
+        axes.set_title(_seeds_title(env, points[0]["seeds"]), fontsize=10)
     figure.suptitle("ERSAC: component ablation, every arm on the same seeds")
     return [_save(figure, out_dir / "component_ablation.png"), write_csv(out_dir / "component_ablation.csv", rows)]
 
