@@ -231,7 +231,6 @@ def test_act_time_weights_of_a_state_do_not_depend_on_the_batch():
         np.testing.assert_allclose(alone[0], together[b], rtol=1e-6, atol=1e-7)
 
 
-
 def assert_consistent(tree):
     """Every node reached from the root is whole: a leaf holds exactly the slots that name it, at their positions,
     in the exact box of their keys; an inner node counts its children's slots and holds their boxes."""
