@@ -10,7 +10,16 @@ import pytest
 import yaml
 
 from sb3_ersac.study.__main__ import main
-from sb3_ersac.study.tuning import TASK_ATTRIBUTE, WORKER_SEEDS, best_settings, tune, tuning_task, yaml_block
+from sb3_ersac.study.tuning import (
+    JOURNAL,
+    TASK_ATTRIBUTE,
+    WORKER_SEEDS,
+    best_settings,
+    tune,
+    tuning_task,
+    write_tuning_report,
+    yaml_block,
+)
 from sb3_ersac.zoo import open_storage
 
 BUDGET = ["-n", "200", "--n-evaluations", "2", "--eval-episodes", "1", "--eval-envs", "1", "--n-startup-trials", "1"]
@@ -109,6 +118,17 @@ def test_the_yaml_block_says_when_trials_tie_at_the_best_value():
     assert block.splitlines()[0].endswith("best 1000.0 (trial 0; 2 trials tie, optuna keeps the first)")
     # the packaged block's own 20 000 steps stay; the tuned eta replaces the shared one
     assert yaml.safe_load("default: &shared {}\n" + block)["InvertedPendulum-v5"] == {"n_timesteps": 20000, "eta": 0.5}
+
+
+def test_the_report_leaves_out_a_study_with_no_trial_yet(tmp_path):
+    storage = open_storage(str(tmp_path / JOURNAL))
+    reached = optuna.create_study(study_name="reached", storage=storage, direction="maximize")
+    reached.enqueue_trial({})
+    reached.ask()  # a trial still running: the table shows it
+    optuna.create_study(study_name="not_reached", storage=storage, direction="maximize")
+    written = write_tuning_report(tmp_path)
+    assert [path.relative_to(tmp_path).as_posix() for path in written] == ["reached/trials.csv", "reached/trials.md"]
+    assert not (tmp_path / "not_reached").exists()
 
 
 def test_every_tuned_block_of_ersac_yml_is_its_committed_studys_best_trial():

@@ -296,7 +296,8 @@ def _save_plots(study: Any, folder: Path, with_importance: bool) -> list[Path]:
 def write_tuning_report(tuning_dir: str | Path, out: str | Path | None = None) -> list[Path]:
     """Per study of ``<tuning_dir>/optuna.log``, in ``<out>/<study name>/``: ``trials.csv``, ``trials.md``,
     ``history.png``, ``importance.png`` (from two complete trials on) and, for a study that :func:`tune` ran,
-    ``best.yml``; returns the files written."""
+    ``best.yml``; a study with no trial yet (a task :func:`tune` has not reached) gets no folder. Returns the
+    files written."""
     import optuna
     from optuna.trial import TrialState
 
@@ -309,9 +310,11 @@ def write_tuning_report(tuning_dir: str | Path, out: str | Path | None = None) -
     written = []
     for name in sorted(optuna.get_all_study_names(storage)):
         study = optuna.load_study(study_name=name, storage=storage)
+        rows = trial_table(study)
+        if not rows:
+            continue
         folder = Path(out or tuning_dir, name)
         folder.mkdir(parents=True, exist_ok=True)
-        rows = trial_table(study)
         written.append(write_csv(folder / "trials.csv", rows))
         (folder / "trials.md").write_text(_markdown(rows))
         written.append(folder / "trials.md")
