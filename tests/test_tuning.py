@@ -123,7 +123,6 @@ def test_the_yaml_block_says_when_trials_tie_at_the_best_value():
 def test_the_report_leaves_out_a_study_with_no_trial_yet(tmp_path):
     storage = open_storage(str(tmp_path / JOURNAL))
     reached = optuna.create_study(study_name="reached", storage=storage, direction="maximize")
-    reached.enqueue_trial({})
     reached.ask()  # a trial still running: the table shows it
     optuna.create_study(study_name="not_reached", storage=storage, direction="maximize")
     written = write_tuning_report(tmp_path)
