@@ -1,4 +1,4 @@
-# tuned: 10 trials (3 pruned) of 50000 steps, study ersac_Hopper-v5_n50000_eval10x10_memory; objective: mean return of the last evaluation (at the trial's last step); best 2914.2 (trial 9)
+# tuned: 16 trials (7 pruned) of 50000 steps, study ersac_Hopper-v5_n50000_eval10x10_memory; objective: mean return of the last evaluation (at the trial's last step); best 2914.2 (trial 9)
 Hopper-v5:
   <<: *shared
   eta: 0.026717304144980025
