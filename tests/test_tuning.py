@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import dataclasses
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import optuna
@@ -128,6 +131,31 @@ def test_the_report_leaves_out_a_study_with_no_trial_yet(tmp_path):
     written = write_tuning_report(tmp_path)
     assert [path.relative_to(tmp_path).as_posix() for path in written] == ["reached/trials.csv", "reached/trials.md"]
     assert not (tmp_path / "not_reached").exists()
+
+
+def test_the_report_of_the_same_trials_is_the_same_bytes_in_every_process(tmp_path):
+    # optuna orders parameters from a set, so without a fixed order those of equal importance (here the six that
+    # never change) would swap places with the process's string hashing and importance.png would change
+    storage = open_storage(str(tmp_path / JOURNAL))
+    study = optuna.create_study(study_name="same", storage=storage, direction="maximize")
+    distribution = optuna.distributions.FloatDistribution(0, 2)
+    unused = {f"knob_{letter}": 1.0 for letter in "abcdef"}
+    for eta in (0.1, 0.5, 0.9, 1.3, 1.7):
+        study.add_trial(
+            optuna.trial.create_trial(
+                params={"eta": eta, **unused},
+                distributions={name: distribution for name in ("eta", *unused)},
+                value=-abs(eta - 0.5),
+            )
+        )
+    reports = []
+    for hash_seed in ("1", "2", "3"):
+        out = tmp_path / f"report_{hash_seed}"
+        command = [sys.executable, "-m", "sb3_ersac.study", "tuning-report", "--tuning-dir", str(tmp_path)]
+        subprocess.run([*command, "--out", str(out)], check=True, env={**os.environ, "PYTHONHASHSEED": hash_seed})
+        reports.append({name: (out / "same" / name).read_bytes() for name in ("importance.png", "importance.csv")})
+    assert reports[0] == reports[1] == reports[2]
+    assert reports[0]["importance.csv"].decode().splitlines()[1].startswith("eta,")
 
 
 def test_every_tuned_block_of_ersac_yml_is_its_committed_studys_best_trial():

@@ -268,8 +268,28 @@ def _markdown(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _param_names(study: Any) -> list[str]:
+    """The complete trials' parameters, sorted. Left to itself optuna lists them from a set, whose order follows
+    the process's string hashing, so parameters of equal importance would swap places from one report to the next
+    and the same trials would give a different importance.png."""
+    from optuna.trial import TrialState
+
+    complete = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
+    return sorted({name for trial in complete for name in trial.distributions})
+
+
+def param_importances(study: Any) -> list[dict[str, Any]]:
+    """optuna's parameter importances (its default evaluator, PED-ANOVA), largest first."""
+    import optuna
+
+    importances = optuna.importance.get_param_importances(study, params=_param_names(study))
+    return [{"parameter": name, "importance": round(value, 4)} for name, value in importances.items()]
+
+
 def _save_plots(study: Any, folder: Path, with_importance: bool) -> list[Path]:
     """optuna's optimization history and, from two complete trials on, its parameter importances, as PNG files."""
+    import functools
+
     import matplotlib
 
     matplotlib.use("Agg")
@@ -279,7 +299,7 @@ def _save_plots(study: Any, folder: Path, with_importance: bool) -> list[Path]:
 
     plots: list[tuple[str, Callable[[Any], Any]]] = [("history.png", plot_optimization_history)]
     if with_importance:
-        plots.append(("importance.png", plot_param_importances))
+        plots.append(("importance.png", functools.partial(plot_param_importances, params=_param_names(study))))
     written = []
     for file_name, plot in plots:
         with warnings.catch_warnings():
@@ -295,8 +315,8 @@ def _save_plots(study: Any, folder: Path, with_importance: bool) -> list[Path]:
 
 def write_tuning_report(tuning_dir: str | Path, out: str | Path | None = None) -> list[Path]:
     """Per study of ``<tuning_dir>/optuna.log``, in ``<out>/<study name>/``: ``trials.csv``, ``trials.md``,
-    ``history.png``, ``importance.png`` (from two complete trials on) and, for a study that :func:`tune` ran,
-    ``best.yml``; a study with no trial yet (a task :func:`tune` has not reached) gets no folder. Returns the
+    ``history.png``, ``importance.png`` and ``importance.csv`` (from two complete trials on) and, for a study that
+    :func:`tune` ran, ``best.yml``; a study with no trial yet (a task :func:`tune` has not reached) gets no folder. Returns the
     files written."""
     import optuna
     from optuna.trial import TrialState
@@ -322,6 +342,8 @@ def write_tuning_report(tuning_dir: str | Path, out: str | Path | None = None) -
         if not complete:
             continue
         written += _save_plots(study, folder, with_importance=len(complete) > 1)
+        if len(complete) > 1:
+            written.append(write_csv(folder / "importance.csv", param_importances(study)))
         if TASK_ATTRIBUTE in study.user_attrs:  # a study that tune ran: its budget is known
             (folder / "best.yml").write_text(yaml_block(study))
             written.append(folder / "best.yml")
