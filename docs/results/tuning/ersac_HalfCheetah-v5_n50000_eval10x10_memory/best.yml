@@ -1,4 +1,4 @@
-# tuned: 12 trials (7 pruned) of 50000 steps, study ersac_HalfCheetah-v5_n50000_eval10x10_memory; objective: mean return of the last evaluation (at the trial's last step); best 3081.1 (trial 0)
+# tuned: 16 trials (11 pruned) of 50000 steps, study ersac_HalfCheetah-v5_n50000_eval10x10_memory; objective: mean return of the last evaluation (at the trial's last step); best 3081.1 (trial 0)
 HalfCheetah-v5:
   <<: *shared
   eta: 1.0868098835819309
