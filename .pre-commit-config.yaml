@@ -9,6 +9,11 @@ repos:
         entry: .venv/bin/ruff check
         language: system
         types: [python]
+      - id: ruff-format
+        name: ruff format --check
+        entry: .venv/bin/ruff format --check
+        language: system
+        types: [python]
       - id: mypy
         name: mypy (sb3_ersac, as configured in pyproject.toml)
         entry: .venv/bin/mypy

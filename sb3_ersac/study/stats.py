@@ -21,9 +21,7 @@ try:
     from rliable import metrics
     from scipy import stats
 except ImportError as error:  # the study extra
-    raise ImportError(
-        f"The study's report needs rliable and scipy ({error}): pip install 'sb3-ersac[study]'."
-    ) from error
+    raise ImportError(f"The study's report needs rliable and scipy ({error}): pip install 'sb3-ersac[study]'.") from error
 
 # The paper's Table 1 (DESIGN.md section 4); Pendulum-v1's runs stay in the study but out of the headline.
 PAPER_TASKS = (
