@@ -1,11 +1,11 @@
-# tuned: 4 trials (0 pruned) of 50000 steps, study ersac_Walker2d-v5_n50000_eval10x10_memory; objective: mean return of the last evaluation (at the trial's last step); best 968.8 (trial 8)
+# tuned: 10 trials (4 pruned) of 50000 steps, study ersac_Walker2d-v5_n50000_eval10x10_memory; objective: mean return of the last evaluation (at the trial's last step); best 1282.3 (trial 10)
 Walker2d-v5:
   <<: *shared
-  eta: 0.017129595496758077
-  n_neighbors: 8
-  trajectory_length: 3
-  key_dim: 16
-  past_features_dim: 32
+  eta: 1.0269253609035345
+  n_neighbors: 6
+  trajectory_length: 5
+  key_dim: 8
+  past_features_dim: 16
   return_horizon: 1
   neighbor_weighting: 'softmin'
-  replay_buffer_kwargs: "dict(temperature=0.3681780548718549)"
+  replay_buffer_kwargs: "dict(temperature=20.099028250106777)"
