@@ -1,4 +1,4 @@
-# tuned: 10 trials (4 pruned) of 50000 steps, study ersac_Walker2d-v5_n50000_eval10x10_memory; objective: mean return of the last evaluation (at the trial's last step); best 1282.3 (trial 10)
+# tuned: 16 trials (8 pruned) of 50000 steps, study ersac_Walker2d-v5_n50000_eval10x10_memory; objective: mean return of the last evaluation (at the trial's last step); best 1282.3 (trial 10)
 Walker2d-v5:
   <<: *shared
   eta: 1.0269253609035345
