@@ -122,3 +122,75 @@ def test_the_committed_validation_table_is_what_compare_writes_from_the_committe
     rows = report.comparison_rows(report.load_study(RESULTS / "validation"), report.load_study(RESULTS / "study"), "ersac")
     assert (RESULTS / "validation" / "comparison.md").read_text() == report.format_comparison(rows)
     assert "results/validation/comparison.md" in (DOCS / "results.md").read_text()
+
+
+def tuned_blocks() -> dict[str, dict]:
+    """The task blocks of ``ersac.yml`` that sit under a ``# tuned:`` comment, merged with the shared block."""
+    import yaml
+
+    from sb3_ersac.zoo import hyperparams_path
+
+    lines = hyperparams_path("ersac").read_text().splitlines()
+    config = yaml.safe_load("\n".join(lines))
+    tasks = [lines[i + 1].rstrip(":") for i, line in enumerate(lines[:-1]) if line.startswith("# tuned:")]
+    return {task: config[task] for task in tasks}
+
+
+def rounds_to(text: str, value: float) -> bool:
+    """``text`` is ``value`` written to the decimals it shows."""
+    decimals = len(text.split(".")[1]) if "." in text else 0
+    return abs(float(text) - value) <= 0.5 * 10**-decimals + 1e-12
+
+
+def setting_errors(task: str, block: dict, text: str) -> list[str]:
+    """What ``text``, one doc row's wording of a tuned block, gets wrong about ``block``."""
+    errors = []
+    found = re.search(r"\beta (\d[\d.]*\d|\d)", text)
+    if not found or not rounds_to(found[1], float(block["eta"])):
+        errors.append(f"eta is {block['eta']}")
+    for word, key in [("K", "n_neighbors"), ("key", "key_dim"), ("d", "trajectory_length"), ("features", "past_features_dim")]:
+        found = re.search(rf"\b{word} (\d+)\b", text)
+        if not found or int(found[1]) != int(block[key]):
+            errors.append(f"{word} is {block[key]}")
+    horizon = block["return_horizon"]
+    wording = "full-episode returns" if horizon == "episode" else f"{horizon}-step returns"
+    if wording not in text:
+        errors.append(f"the returns are {wording!r}")
+    weighting = block["neighbor_weighting"]
+    if weighting == "softmin":
+        temperature = re.search(r"temperature=([\d.e+-]+)", block.get("replay_buffer_kwargs", ""))
+        written = re.search(r"softmin at temperature (\d[\d.]*)", text)
+        if temperature and not (written and rounds_to(written[1], float(temperature[1]))):
+            errors.append(f"softmin's temperature is {temperature[1]}")
+        if "softmin" not in text:
+            errors.append("the weights are softmin")
+    elif f"{'inverse-distance' if weighting == 'inverse' else weighting} weights" not in text:
+        errors.append(f"the weights are {weighting}")
+    return [f"{task}: {error}" for error in errors]
+
+
+def table_rows(page: Path, column: int) -> dict[str, str]:
+    """The first column of each row of a page's markdown tables, and the text of another of its columns."""
+    rows = {}
+    for line in page.read_text().splitlines():
+        cells = [cell.strip() for cell in line.strip().strip("|").split("|")]
+        if line.startswith("|") and len(cells) > column:
+            rows.setdefault(cells[0], cells[column])
+    return rows
+
+
+@pytest.mark.parametrize(
+    "page, column, prefix",
+    [("results.md", 3, ""), ("rl-zoo3.md", 2, "eta ")],
+    ids=["results-tuning-table", "rl-zoo3-task-table"],
+)
+def test_the_tables_that_restate_the_tuned_blocks_say_what_ersac_yml_holds(page, column, prefix):
+    """docs/results.md's tuning table and docs/rl-zoo3.md's task table write each tuned block out by hand."""
+    rows = table_rows(DOCS / page, column)
+    errors = []
+    for task, block in tuned_blocks().items():
+        if task not in rows:
+            errors.append(f"{task}: no row")
+        else:
+            errors += setting_errors(task, block, prefix + rows[task])
+    assert not errors, f"docs/{page} disagrees with ersac.yml: {'; '.join(errors)}"
