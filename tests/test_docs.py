@@ -27,10 +27,10 @@ BINARY = {".png", ".npz", ".zip", ".pt", ".pkl", ".jpg", ".svg"}
 
 
 def prose_files() -> list[Path]:
-    """The docs tree's text files (not the raw run data of ``docs/results/study/``), the README and the changelog."""
+    """The docs tree's text files (not the raw run data of a study's ``runs/``), the README and the changelog."""
     files = [ROOT / "README.md", ROOT / "CHANGELOG.md"]
     for path in sorted(DOCS.rglob("*")):
-        inside_runs = (RESULTS / "study") in path.parents
+        inside_runs = RESULTS in path.parents and "runs" in path.relative_to(RESULTS).parts
         if path.is_file() and path.suffix not in BINARY and not inside_runs and "_build" not in path.parts:
             files.append(path)
     return files
