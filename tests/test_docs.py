@@ -8,6 +8,7 @@
 """
 
 import csv
+import itertools
 import re
 from pathlib import Path
 
@@ -127,13 +128,12 @@ def test_the_committed_validation_table_is_what_compare_writes_from_the_committe
 def tuned_blocks() -> dict[str, dict]:
     """The task blocks of ``ersac.yml`` that sit under a ``# tuned:`` comment, merged with the shared block."""
     import yaml
+    from tuned_tasks import tuned_ersac_tasks
 
     from sb3_ersac.zoo import hyperparams_path
 
-    lines = hyperparams_path("ersac").read_text().splitlines()
-    config = yaml.safe_load("\n".join(lines))
-    tasks = [lines[i + 1].rstrip(":") for i, line in enumerate(lines[:-1]) if line.startswith("# tuned:")]
-    return {task: config[task] for task in tasks}
+    config = yaml.safe_load(hyperparams_path("ersac").read_text())
+    return {task: config[task] for task in sorted(tuned_ersac_tasks())}
 
 
 def rounds_to(text: str, value: float) -> bool:
@@ -169,24 +169,29 @@ def setting_errors(task: str, block: dict, text: str) -> list[str]:
     return [f"{task}: {error}" for error in errors]
 
 
-def table_rows(page: Path, column: int) -> dict[str, str]:
-    """The first column of each row of a page's markdown tables, and the text of another of its columns."""
-    rows = {}
-    for line in page.read_text().splitlines():
-        cells = [cell.strip() for cell in line.strip().strip("|").split("|")]
-        if line.startswith("|") and len(cells) > column:
-            rows.setdefault(cells[0], cells[column])
-    return rows
+def table_cells(line: str) -> list[str]:
+    return [cell.strip() for cell in line.strip().strip("|").split("|")]
+
+
+def table_column(page: Path, heading: str) -> dict[str, str]:
+    """The markdown table of ``page`` that has a column ``heading``: each row's first cell and that column's."""
+    lines = page.read_text().splitlines()
+    for start, line in enumerate(lines):
+        if line.startswith("|") and heading in table_cells(line):
+            column = table_cells(line).index(heading)
+            body = itertools.takewhile(lambda row: row.startswith("|"), lines[start + 2 :])  # past the |---| line
+            return {cells[0]: cells[column] for cells in map(table_cells, body)}
+    raise AssertionError(f"{name(page)} has no table with a column {heading!r}")
 
 
 @pytest.mark.parametrize(
-    "page, column, prefix",
-    [("results.md", 3, ""), ("rl-zoo3.md", 2, "eta ")],
+    "page, heading, prefix",
+    [("results.md", "best settings", ""), ("rl-zoo3.md", "ERSAC `eta`", "eta ")],
     ids=["results-tuning-table", "rl-zoo3-task-table"],
 )
-def test_the_tables_that_restate_the_tuned_blocks_say_what_ersac_yml_holds(page, column, prefix):
+def test_the_tables_that_restate_the_tuned_blocks_say_what_ersac_yml_holds(page, heading, prefix):
     """docs/results.md's tuning table and docs/rl-zoo3.md's task table write each tuned block out by hand."""
-    rows = table_rows(DOCS / page, column)
+    rows = table_column(DOCS / page, heading)
     errors = []
     for task, block in tuned_blocks().items():
         if task not in rows:

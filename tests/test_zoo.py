@@ -8,7 +8,6 @@ import argparse
 import importlib.metadata
 import importlib.util
 import inspect
-import itertools
 import json
 import os
 import subprocess
@@ -18,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from tuned_tasks import tuned_ersac_tasks
 
 pytest.importorskip("rl_zoo3")
 optuna = pytest.importorskip("optuna")
@@ -419,12 +419,6 @@ def test_packaged_configs_share_the_paper_settings():
         entry = configs["ersac"][task]
         assert (entry["n_neighbors"], entry["key_dim"], entry["trajectory_length"]) == (2, 10, 2)
         assert entry["eta"] == eta.get(task, 0.5), task
-
-
-def tuned_ersac_tasks() -> set[str]:
-    """The tasks of ersac.yml whose block comes under a "# tuned:" comment."""
-    lines = hyperparams_path("ersac").read_text().splitlines()
-    return {line.rstrip(":") for previous, line in itertools.pairwise(lines) if previous.startswith("# tuned:")}
 
 
 def config_tasks():
