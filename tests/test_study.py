@@ -117,6 +117,18 @@ def test_runs_finish_with_their_record(tiny_study):
             assert info["best_mean_reward"] == pytest.approx(data["results"].mean(axis=1).max())
 
 
+def test_a_control_run_starts_as_soon_as_its_ersac_run_has_finished(tmp_path, capsys):
+    """On one CPU the grid's order is ERSAC, its control, TD3: the control, ready once ERSAC has finished,
+    starts before TD3, which was ready all along, so a study stopped early has whole pairs."""
+    specs = plan(["ersac", "sac-rscale", "td3"], ["Pendulum-v1"], [0], **TINY)
+    assert run_study(specs, tmp_path, workers=1, extra_params=PARAMS) == []
+    lines = [line for line in capsys.readouterr().out.splitlines() if ": final reward " in line]
+    assert [line.split("] ")[1].split(":")[0] for line in lines] == [spec.label for spec in specs]
+    assert [line.split("; ")[1].split(" left")[0] for line in lines] == ["1 running, 1", "1 running, 0", "0 running, 0"]
+    infos = [json.loads((spec.folder(tmp_path) / "run.json").read_text()) for spec in specs]
+    assert infos[1]["control_scale"] == infos[0]["reward_scale"] > 1.0
+
+
 def test_finished_runs_are_skipped(tiny_study, capsys):
     study, specs = tiny_study
     stamps = [(spec.folder(study) / "run.json").stat().st_mtime_ns for spec in specs]

@@ -472,17 +472,14 @@ def _final_performance(run: Run, n_timesteps: int) -> float:
     return study_run.final
 
 
-def _train(
-    spec: RunSpec, extra_params: Sequence[str], control_scale: float | None, models: bool
-) -> tuple[dict[str, Any], float | None]:
-    """One run on a Ray worker: rl-zoo3 in a scratch folder; returns ``(result, reward_scale)``.
+def _train(spec: RunSpec, extra_params: Sequence[str], control_scale: float | None, models: bool) -> dict[str, Any]:
+    """One run on a Ray worker: rl-zoo3 in a scratch folder.
 
-    ``result`` holds the run's files and, if it trained to the end, its ``run.json`` record (``info``) and
-    final performance, else the ``error``. ``reward_scale`` is a separate return so that the control run that
-    waits for it does not receive this run's files. Raises :class:`RunKilled` for Ray to retry the run."""
+    Returns the run's files and, if it trained to the end, its ``run.json`` record (``info``) and final
+    performance, else the ``error``. Raises :class:`RunKilled` for Ray to retry the run."""
     source = spec.source()
     if source is not None and control_scale is None:
-        return {"error": f"{source.label} failed or logged no reward scale, so this run cannot be set up"}, None
+        return {"error": f"{source.label} logged no reward scale, so this run cannot be set up"}
     environment = {**os.environ, **ONE_THREAD}
     with _scratch_folder() as folder:
         command = train_command(spec, folder, extra_params, control_scale)
@@ -499,10 +496,10 @@ def _train(
             raise RunKilled(f"rl-zoo3 training {spec.label} on {socket.gethostname()} was killed by signal {-returncode}.")
         files = _run_files(folder, models)
         if returncode != 0:
-            return {"error": f"rl-zoo3 exited with {returncode}", "files": files}, None
+            return {"error": f"rl-zoo3 exited with {returncode}", "files": files}
         evaluations = find_runs(folder, spec.algo, spec.env, finished_only=True)
         if not evaluations:
-            return {"error": "rl-zoo3 exited cleanly but left no final model and evaluations", "files": files}, None
+            return {"error": "rl-zoo3 exited cleanly but left no final model and evaluations", "files": files}
         scale = mean_reward_scale(folder / "progress.csv", spec.algo) if spec.algo in EXPANDED else None
         info = {
             "variant": spec.variant,
@@ -528,7 +525,7 @@ def _train(
             "command": command,
         }
         final = _final_performance(evaluations[-1], spec.n_timesteps)
-        return {"info": info, "files": files, "final": final}, scale
+        return {"info": info, "files": files, "final": final}
 
 
 def _write_atomically(path: Path, data: bytes) -> None:
@@ -576,22 +573,30 @@ def _connect(address: str | None, workers: int) -> tuple[Any, bool]:
 
 @dataclass
 class _Grid:
-    """The runs one :func:`run_study` call hands to Ray, and what they cost so far."""
+    """The runs one :func:`run_study` call trains, and what they cost so far."""
 
     total: int
     cpus: int
-    pending: dict[Any, RunSpec]  # the ObjectRef of each run's result -> the run
+    queue: list[RunSpec]  # not started yet, in the grid's order
+    pending: dict[Any, RunSpec]  # started: the ObjectRef of each run's result -> the run
     failed: list[RunSpec]
     walls: dict[str, list[float]]
+    scales: dict[RunSpec, float | None]  # the reward scale of each ERSAC run finished by this call
 
     def done(self) -> int:
-        return self.total - len(self.pending) - len(self.failed)
+        return self.total - len(self.queue) - len(self.pending) - len(self.failed)
+
+    def ready(self) -> list[RunSpec]:
+        """The runs not started whose ERSAC run, if they have one, is not still to train, in the grid's order."""
+        unfinished = set(self.queue) | set(self.pending.values())
+        return [spec for spec in self.queue if spec.source() not in unfinished]
 
     def running(self) -> int:
-        """The runs Ray may be training now: those not waiting for another run, at most one per CPU."""
-        waiting = set(self.pending.values())
-        ready = [spec for spec in waiting if spec.source() not in waiting]
-        return min(len(ready), self.cpus)
+        """The runs Ray may be training now: those started and those ready to start, at most one per CPU."""
+        return min(len(self.pending) + len(self.ready()), self.cpus)
+
+    def left(self) -> int:
+        return len(self.queue) + len(self.pending) - self.running()
 
     def estimate(self) -> str:
         """Time left: each run to go costs the mean wall time of its variant so far (of all runs if new)."""
@@ -605,42 +610,43 @@ class _Grid:
             return sum(values) / len(values) if values else mean_all
 
         # the running runs are half-way on average
-        left = sum(cost(spec) for spec in self.pending.values()) - mean_all / 2 * self.running()
+        to_go = [*self.queue, *self.pending.values()]
+        left = sum(cost(spec) for spec in to_go) - mean_all / 2 * self.running()
         return f"about {_duration(max(left, 0.0) / self.cpus)} left"
 
 
-def _submit(ray: Any, todo: Sequence[RunSpec], study_dir: Path, extra_params: Sequence[str], models: bool) -> dict:
-    """One Ray task per run; a control run's task takes its ERSAC task's reward scale as an argument (or the
-    recorded one, if that run finished earlier), so Ray starts it once that run has finished."""
-    task = ray.remote(_train).options(num_cpus=1, num_returns=2, max_retries=RETRIES, retry_exceptions=[RunKilled])
-    refs: dict[RunSpec, Any] = {}
-
-    def submit(spec: RunSpec) -> None:
+def _start_ready(task: Any, grid: _Grid, study_dir: Path, extra_params: Sequence[str], models: bool) -> None:
+    """Start the first ready runs of the queue until every CPU has one. A control run is ready once its ERSAC
+    run has finished (its reward scale is then known) and, being next to it in the grid, starts before the
+    runs after it: a study stopped early has whole pairs."""
+    while len(grid.pending) < grid.cpus:
+        ready = grid.ready()
+        if not ready:
+            return
+        spec = ready[0]
+        grid.queue.remove(spec)
         source = spec.source()
-        scale: Any = None
+        scale: float | None = None
+        if source is not None and source in grid.failed:
+            print(f"FAILED {spec.label}: {source.label} failed", flush=True)
+            grid.failed.append(spec)
+            continue
         if source is not None:
-            if source in todo:
-                if source not in refs:
-                    submit(source)
-                scale = refs[source][1]
-            elif is_finished(source, study_dir):
-                scale = read_run_info(source, study_dir)["reward_scale"]
-        refs[spec] = task.remote(spec, list(extra_params), scale, models)
+            # None (its ERSAC run logged no scale) makes the task return an error saying so
+            scale = grid.scales[source] if source in grid.scales else _recorded_scale(source, study_dir)
+        grid.pending[task.remote(spec, list(extra_params), scale, models)] = spec
 
-    for spec in todo:
-        if spec not in refs:
-            submit(spec)
-    return {result: spec for spec, (result, _) in refs.items()}
+
+def _recorded_scale(spec: RunSpec, study_dir: Path) -> float | None:
+    return read_run_info(spec, study_dir)["reward_scale"] if is_finished(spec, study_dir) else None
 
 
 def _record(ray: Any, grid: _Grid, spec: RunSpec, ref: Any, study_dir: Path) -> None:
     """Write a finished task's run into the study and print its line."""
     try:
         result = ray.get(ref)
-    except ray.exceptions.RayError as error:  # killed more often than RETRIES, or its ERSAC run's task was
-        source = spec.source()
-        reason = f"{source.label} failed" if source in grid.failed else str(error).strip().splitlines()[-1]
-        print(f"FAILED {spec.label}: {reason}", flush=True)
+    except ray.exceptions.RayError as error:  # killed more often than RETRIES
+        print(f"FAILED {spec.label}: {str(error).strip().splitlines()[-1]}", flush=True)
         grid.failed.append(spec)
         return
     _write_run(spec, study_dir, result)
@@ -651,9 +657,10 @@ def _record(ray: Any, grid: _Grid, spec: RunSpec, ref: Any, study_dir: Path) -> 
         return
     wall = result["info"]["wall_s"]
     grid.walls.setdefault(spec.variant, []).append(wall)
+    grid.scales[spec] = result["info"]["reward_scale"]
     print(
         f"[{grid.done()}/{grid.total}] {spec.label}: final reward {result['final']:.1f} in {_duration(wall)}"
-        f" on {result['info']['host']}; {grid.running()} running, {len(grid.pending) - grid.running()} left,"
+        f" on {result['info']['host']}; {grid.running()} running, {grid.left()} left,"
         f" {grid.estimate()}",
         flush=True,
     )
@@ -677,11 +684,10 @@ def _prepare(specs: Sequence[RunSpec], study_dir: Path, extra_params: Sequence[s
     return todo
 
 
-def _train_on_ray(
-    ray: Any, grid: _Grid, todo: Sequence[RunSpec], study_dir: Path, extra_params: Sequence[str], models: bool
-) -> None:
-    """Hand ``todo`` to Ray and write each run as it finishes. SIGTERM, like SIGINT, stops the driver with a
-    ``KeyboardInterrupt``; the runs still pending are then cancelled, and nothing of them is written."""
+def _train_on_ray(ray: Any, grid: _Grid, study_dir: Path, extra_params: Sequence[str], models: bool) -> None:
+    """Train the grid's queue on Ray, one run per CPU, and write each run as it finishes. SIGTERM, like SIGINT,
+    stops the driver with a ``KeyboardInterrupt``; the runs started are then cancelled, and nothing of them is
+    written."""
     received: list[int] = []
 
     def stop(signum: int, frame: object) -> None:
@@ -690,10 +696,12 @@ def _train_on_ray(
 
     previous = signal.signal(signal.SIGTERM, stop)
     try:
-        grid.pending = _submit(ray, todo, study_dir, extra_params, models)
+        task = ray.remote(_train).options(num_cpus=1, max_retries=RETRIES, retry_exceptions=[RunKilled])
+        _start_ready(task, grid, study_dir, extra_params, models)
         while grid.pending:
             (ref,), _ = ray.wait(list(grid.pending), num_returns=1)
             _record(ray, grid, grid.pending.pop(ref), ref, study_dir)
+            _start_ready(task, grid, study_dir, extra_params, models)
     except KeyboardInterrupt:
         # Ray turns an interrupt inside its calls into a bare KeyboardInterrupt: the reason is said here
         by = f" by signal {received[0]}" if received else ""
@@ -725,10 +733,11 @@ def run_study(
             return []
         ray, started = _connect(address, workers or os.cpu_count() or 1)
         try:
-            grid = _Grid(len(specs), max(int(ray.cluster_resources().get("CPU", 1)), 1), {}, [], {})
+            cpus = max(int(ray.cluster_resources().get("CPU", 1)), 1)
+            grid = _Grid(len(specs), cpus, queue=list(todo), pending={}, failed=[], walls={}, scales={})
             where = f"the Ray cluster at {address}" if address else "a local Ray"
             print(f"training {len(todo)} runs on {where} of {grid.cpus} CPUs, one run per CPU", flush=True)
-            _train_on_ray(ray, grid, todo, study_dir, extra_params, models)
+            _train_on_ray(ray, grid, study_dir, extra_params, models)
         finally:
             if started:
                 ray.shutdown()
