@@ -1,0 +1,46 @@
+!!python/object/apply:collections.OrderedDict
+- - - batch_size
+    - 256
+  - - buffer_size
+    - 100000
+  - - callback
+    - - sb3_ersac.common.callbacks.CSVLogCallback:
+          folder: /tmp/sb3-ersac-study-0/22623-z9_xfw89
+      - sb3_ersac.common.callbacks.QBiasCallback:
+          eval_freq: 2000
+  - - ent_coef
+    - auto_0.1
+  - - eta
+    - 0.5013904582767919
+  - - gamma
+    - 0.99
+  - - gradient_steps
+    - 1
+  - - key_dim
+    - 4
+  - - learning_rate
+    - 0.001
+  - - learning_starts
+    - 1000
+  - - n_neighbors
+    - 3
+  - - n_timesteps
+    - 20000
+  - - neighbor_weighting
+    - softmin
+  - - past_features_dim
+    - 16
+  - - policy
+    - MlpPolicy
+  - - policy_kwargs
+    - dict(net_arch=[256, 256], activation_fn=nn.ReLU)
+  - - replay_buffer_kwargs
+    - dict(temperature=0.09685979037666147)
+  - - return_horizon
+    - episode
+  - - tau
+    - 0.005
+  - - train_freq
+    - 1
+  - - trajectory_length
+    - 5
