@@ -581,7 +581,6 @@ class _Grid:
     pending: dict[Any, RunSpec]  # started: the ObjectRef of each run's result -> the run
     failed: list[RunSpec]
     walls: dict[str, list[float]]
-    scales: dict[RunSpec, float | None]  # the reward scale of each ERSAC run finished by this call
 
     def done(self) -> int:
         return self.total - len(self.queue) - len(self.pending) - len(self.failed)
@@ -627,18 +626,15 @@ def _start_ready(task: Any, grid: _Grid, study_dir: Path, extra_params: Sequence
         grid.queue.remove(spec)
         source = spec.source()
         scale: float | None = None
-        if source is not None and source in grid.failed:
-            print(f"FAILED {spec.label}: {source.label} failed", flush=True)
-            grid.failed.append(spec)
-            continue
         if source is not None:
-            # None (its ERSAC run logged no scale) makes the task return an error saying so
-            scale = grid.scales[source] if source in grid.scales else _recorded_scale(source, study_dir)
+            if source in grid.failed:
+                print(f"FAILED {spec.label}: {source.label} failed", flush=True)
+                grid.failed.append(spec)
+                continue
+            # its ERSAC run has finished, in this call or before, and its run.json holds the scale; None (no
+            # scale logged, or a source outside the grid that never ran) makes the task return an error
+            scale = read_run_info(source, study_dir)["reward_scale"] if is_finished(source, study_dir) else None
         grid.pending[task.remote(spec, list(extra_params), scale, models)] = spec
-
-
-def _recorded_scale(spec: RunSpec, study_dir: Path) -> float | None:
-    return read_run_info(spec, study_dir)["reward_scale"] if is_finished(spec, study_dir) else None
 
 
 def _record(ray: Any, grid: _Grid, spec: RunSpec, ref: Any, study_dir: Path) -> None:
@@ -657,7 +653,6 @@ def _record(ray: Any, grid: _Grid, spec: RunSpec, ref: Any, study_dir: Path) -> 
         return
     wall = result["info"]["wall_s"]
     grid.walls.setdefault(spec.variant, []).append(wall)
-    grid.scales[spec] = result["info"]["reward_scale"]
     print(
         f"[{grid.done()}/{grid.total}] {spec.label}: final reward {result['final']:.1f} in {_duration(wall)}"
         f" on {result['info']['host']}; {grid.running()} running, {grid.left()} left,"
@@ -734,7 +729,7 @@ def run_study(
         ray, started = _connect(address, workers or os.cpu_count() or 1)
         try:
             cpus = max(int(ray.cluster_resources().get("CPU", 1)), 1)
-            grid = _Grid(len(specs), cpus, queue=list(todo), pending={}, failed=[], walls={}, scales={})
+            grid = _Grid(len(specs), cpus, queue=list(todo), pending={}, failed=[], walls={})
             where = f"the Ray cluster at {address}" if address else "a local Ray"
             print(f"training {len(todo)} runs on {where} of {grid.cpus} CPUs, one run per CPU", flush=True)
             _train_on_ray(ray, grid, study_dir, extra_params, models)
