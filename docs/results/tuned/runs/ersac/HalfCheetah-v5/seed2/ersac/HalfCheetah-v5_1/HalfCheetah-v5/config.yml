@@ -1,0 +1,44 @@
+!!python/object/apply:collections.OrderedDict
+- - - batch_size
+    - 256
+  - - buffer_size
+    - 100000
+  - - callback
+    - - sb3_ersac.common.callbacks.CSVLogCallback:
+          folder: /tmp/sb3-ersac-study-0/10905-k58z7pxy
+      - sb3_ersac.common.callbacks.QBiasCallback:
+          eval_freq: 10000
+  - - ent_coef
+    - auto_0.1
+  - - eta
+    - 1.0868098835819309
+  - - gamma
+    - 0.99
+  - - gradient_steps
+    - 1
+  - - key_dim
+    - 4
+  - - learning_rate
+    - 0.001
+  - - learning_starts
+    - 1000
+  - - n_neighbors
+    - 3
+  - - n_timesteps
+    - 100000.0
+  - - neighbor_weighting
+    - uniform
+  - - past_features_dim
+    - 64
+  - - policy
+    - MlpPolicy
+  - - policy_kwargs
+    - dict(net_arch=[256, 256], activation_fn=nn.ReLU)
+  - - return_horizon
+    - 5
+  - - tau
+    - 0.005
+  - - train_freq
+    - 1
+  - - trajectory_length
+    - 3
