@@ -1,0 +1,95 @@
+!!python/object/apply:collections.OrderedDict
+- - - algo
+    - sac
+  - - conf_file
+    - /work/main/sb3_ersac/hyperparams/sac.yml
+  - - device
+    - auto
+  - - env
+    - HalfCheetah-v5
+  - - env_kwargs
+    - null
+  - - eval_env_kwargs
+    - null
+  - - eval_episodes
+    - 10
+  - - eval_freq
+    - 1000
+  - - gym_packages
+    - []
+  - - hyperparams
+    - callback:
+      - sb3_ersac.common.callbacks.CSVLogCallback:
+          folder: /tmp/sb3-ersac-study-0/10905-qo88j8vr
+      - sb3_ersac.common.callbacks.QBiasCallback:
+          eval_freq: 10000
+          reward_scale: 3.4937010348053756
+      env_wrapper:
+        sb3_ersac.study.wrappers.ScaleReward:
+          scale: 3.4937010348053756
+  - - log_folder
+    - /tmp/sb3-ersac-study-0/10905-qo88j8vr
+  - - log_interval
+    - -1
+  - - max_total_trials
+    - null
+  - - n_eval_envs
+    - 10
+  - - n_evaluations
+    - null
+  - - n_jobs
+    - 1
+  - - n_startup_trials
+    - 10
+  - - n_timesteps
+    - 100000
+  - - n_trials
+    - 500
+  - - no_optim_plots
+    - false
+  - - num_threads
+    - 1
+  - - optimization_log_path
+    - null
+  - - optimize_hyperparameters
+    - false
+  - - progress
+    - false
+  - - pruner
+    - median
+  - - sampler
+    - tpe
+  - - save_freq
+    - -1
+  - - save_replay_buffer
+    - false
+  - - seed
+    - 2
+  - - storage
+    - null
+  - - study_name
+    - null
+  - - tensorboard_log
+    - ''
+  - - track
+    - false
+  - - trained_agent
+    - ''
+  - - trial_id
+    - null
+  - - truncate_last_trajectory
+    - true
+  - - uuid
+    - false
+  - - vec_env
+    - dummy
+  - - verbose
+    - 1
+  - - wandb_entity
+    - null
+  - - wandb_group
+    - null
+  - - wandb_project_name
+    - sb3
+  - - wandb_tags
+    - []
