@@ -1,0 +1,91 @@
+!!python/object/apply:collections.OrderedDict
+- - - algo
+    - ersac
+  - - conf_file
+    - /work/main/sb3_ersac/hyperparams/ersac.yml
+  - - device
+    - auto
+  - - env
+    - Walker2d-v5
+  - - env_kwargs
+    - null
+  - - eval_env_kwargs
+    - null
+  - - eval_episodes
+    - 10
+  - - eval_freq
+    - 1000
+  - - gym_packages
+    - []
+  - - hyperparams
+    - callback:
+      - sb3_ersac.common.callbacks.CSVLogCallback:
+          folder: /tmp/sb3-ersac-study-0/11966-8cjk1uue
+      - sb3_ersac.common.callbacks.QBiasCallback:
+          eval_freq: 10000
+  - - log_folder
+    - /tmp/sb3-ersac-study-0/11966-8cjk1uue
+  - - log_interval
+    - -1
+  - - max_total_trials
+    - null
+  - - n_eval_envs
+    - 10
+  - - n_evaluations
+    - null
+  - - n_jobs
+    - 1
+  - - n_startup_trials
+    - 10
+  - - n_timesteps
+    - 100000
+  - - n_trials
+    - 500
+  - - no_optim_plots
+    - false
+  - - num_threads
+    - 1
+  - - optimization_log_path
+    - null
+  - - optimize_hyperparameters
+    - false
+  - - progress
+    - false
+  - - pruner
+    - median
+  - - sampler
+    - tpe
+  - - save_freq
+    - -1
+  - - save_replay_buffer
+    - false
+  - - seed
+    - 3
+  - - storage
+    - null
+  - - study_name
+    - null
+  - - tensorboard_log
+    - ''
+  - - track
+    - false
+  - - trained_agent
+    - ''
+  - - trial_id
+    - null
+  - - truncate_last_trajectory
+    - true
+  - - uuid
+    - false
+  - - vec_env
+    - dummy
+  - - verbose
+    - 1
+  - - wandb_entity
+    - null
+  - - wandb_group
+    - null
+  - - wandb_project_name
+    - sb3
+  - - wandb_tags
+    - []

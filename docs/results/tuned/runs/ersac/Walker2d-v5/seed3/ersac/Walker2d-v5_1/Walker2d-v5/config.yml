@@ -1,0 +1,46 @@
+!!python/object/apply:collections.OrderedDict
+- - - batch_size
+    - 256
+  - - buffer_size
+    - 100000
+  - - callback
+    - - sb3_ersac.common.callbacks.CSVLogCallback:
+          folder: /tmp/sb3-ersac-study-0/11966-8cjk1uue
+      - sb3_ersac.common.callbacks.QBiasCallback:
+          eval_freq: 10000
+  - - ent_coef
+    - auto_0.1
+  - - eta
+    - 1.0269253609035345
+  - - gamma
+    - 0.99
+  - - gradient_steps
+    - 1
+  - - key_dim
+    - 8
+  - - learning_rate
+    - 0.001
+  - - learning_starts
+    - 1000
+  - - n_neighbors
+    - 6
+  - - n_timesteps
+    - 100000.0
+  - - neighbor_weighting
+    - softmin
+  - - past_features_dim
+    - 16
+  - - policy
+    - MlpPolicy
+  - - policy_kwargs
+    - dict(net_arch=[256, 256], activation_fn=nn.ReLU)
+  - - replay_buffer_kwargs
+    - dict(temperature=20.099028250106777)
+  - - return_horizon
+    - 1
+  - - tau
+    - 0.005
+  - - train_freq
+    - 1
+  - - trajectory_length
+    - 5
